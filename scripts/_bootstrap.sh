@@ -1,0 +1,24 @@
+# Sourced by scripts/run and scripts/test: make sure .venv exists and holds the project.
+# Re-installs only when pyproject.toml changed since the last install.
+set -euo pipefail
+ROOT="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
+VENV="$ROOT/.venv"
+PY="${PYTHON:-python3.11}"
+command -v "$PY" >/dev/null || PY=python3
+if [ ! -x "$VENV/bin/python" ]; then
+  echo "[timr] creating virtual environment in $VENV" >&2
+  "$PY" -m venv "$VENV"
+fi
+STAMP="$VENV/.timr-installed"
+if [ ! -f "$STAMP" ] || [ "$ROOT/pyproject.toml" -nt "$STAMP" ]; then
+  echo "[timr] installing dependencies (first run only)" >&2
+  # PyPI's default torch wheel is a multi-GB CUDA build: take a local/CPU one first.
+  if ! "$VENV/bin/python" -c "import torch" 2>/dev/null; then
+    "$VENV/bin/pip" install -q --no-index torch==2.13.0 2>/dev/null \
+      || "$VENV/bin/pip" install -q torch==2.13.0 --index-url https://download.pytorch.org/whl/cpu
+  fi
+  "$VENV/bin/pip" install -q -e "$ROOT[dev]"
+  touch "$STAMP"
+fi
+export PATH="$VENV/bin:$PATH"
+cd "$ROOT"

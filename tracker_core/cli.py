@@ -1,0 +1,181 @@
+"""``timr``: the command line.
+
+    timr track SOURCE [--box x,y,w,h] [--start-frame N] [--mode mt|st] [--weights FILE]
+               [--seed S] [--max-frames N] --out DIR
+
+SOURCE is a sequence folder (OTB, UAV123, TC-128, VOT layouts), a video file, or ``demo``
+(the built-in synthetic sequence). ``--box`` is in 0-based pixels (top-left x, y and size,
+as drawn on the image); without it the source's ground truth on the start frame is used.
+Writes ``boxes.txt`` (OTB text format: 1-based x,y,w,h, one line per frame from the start
+frame), ``trace.jsonl`` (tracker_core.trace) and ``summary.json``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import sys
+import time
+from collections.abc import Sequence as Seq
+from pathlib import Path
+
+import numpy as np
+from tqdm import tqdm
+
+from tracker_core.boxes import Box, iou_cxcywh, xywh_to_cxcywh
+from tracker_core.datasets import Sequence, SequenceError, load_sequences, write_otb_boxes
+from tracker_core.runner import boxes_xywh, create_tracker, trace_header, track_sequence
+from tracker_core.synthetic import SyntheticConfig, make_sequence
+from tracker_core.trace import FrameTrace, TraceWriter
+
+log = logging.getLogger("timr")
+
+
+def parse_box(text: str) -> Box:
+    try:
+        x, y, w, h = (float(v) for v in text.replace(" ", "").split(","))
+        return Box.from_xywh(x, y, w, h)
+    except ValueError as exc:
+        raise argparse.ArgumentTypeError(f"--box wants x,y,w,h with w, h > 0: {exc}") from None
+
+
+def demo_sequence(seed: int = 0) -> Sequence:
+    """The synthetic demo: 640x480, 150 frames, all perturbations on."""
+    return make_sequence(SyntheticConfig(seed=seed)).to_sequence("demo")
+
+
+def open_source(source: str) -> Sequence:
+    if source == "demo":
+        return demo_sequence()
+    sequences = load_sequences(source)
+    if len(sequences) > 1:
+        names = ", ".join(s.name for s in sequences)
+        log.info("%s holds %d targets (%s): tracking the first", source, len(sequences), names)
+    return sequences[0]
+
+
+def _initial_box(seq: Sequence, box: Box | None, start: int) -> Box:
+    if box is not None:
+        return box
+    gt = seq.groundtruth[start]
+    if not np.isfinite(gt).all():
+        raise SystemExit(f"{seq.name}: no ground truth on frame {start}; pass --box x,y,w,h")
+    return Box.from_xywh(*gt)
+
+
+def _check_box_in_frame(box: Box, seq: Sequence) -> None:
+    x1, y1, x2, y2 = box.to_xyxy()
+    if x2 <= 0 or y2 <= 0 or x1 >= seq.width or y1 >= seq.height:
+        raise SystemExit(f"--box {box.to_xywh()} lies outside the {seq.width}x{seq.height} frame")
+
+
+def summarise(
+    seq: Sequence, frames: list[FrameTrace], start: int, seconds: float
+) -> dict[str, object]:
+    tracked = frames[1:]  # the first frame is initialisation, not tracking
+    summary: dict[str, object] = {
+        "sequence": seq.name,
+        "frames": len(frames),
+        "start_frame": start,
+        "fps": len(tracked) / seconds if seconds > 0 and tracked else 0.0,
+        "init_seconds": frames[0].timings.total if frames else 0.0,
+        "mean_iterations": float(np.mean([f.n_iterations for f in tracked])) if tracked else 0.0,
+        "failures": int(sum(f.failed for f in tracked)),
+        "redetections": int(sum(f.redetection is not None for f in tracked)),
+    }
+    gt = seq.groundtruth[start : start + len(frames)]
+    valid = np.isfinite(gt).all(axis=1)
+    if valid[1:].any():
+        iou = iou_cxcywh(np.array([f.box for f in frames]), xywh_to_cxcywh(np.nan_to_num(gt)))
+        iou = iou[1:][valid[1:]]
+        thresholds = np.linspace(0, 1, 21)
+        summary["mean_iou"] = float(iou.mean())
+        summary["auc"] = float(np.mean([(iou > t).mean() for t in thresholds]))
+    return summary
+
+
+def cmd_track(args: argparse.Namespace) -> int:
+    try:
+        seq = open_source(args.source)
+    except SequenceError as exc:
+        raise SystemExit(str(exc)) from None
+    box = _initial_box(seq, args.box, args.start_frame)
+    _check_box_in_frame(box, seq)
+    setup = create_tracker(args.mode, args.weights, args.seed)
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    header = trace_header(setup, source=str(args.source), start_frame=args.start_frame)
+    frames: list[FrameTrace] = []
+    n = len(seq) - args.start_frame
+    if args.max_frames is not None:
+        n = min(n, args.max_frames)
+    bar = tqdm(total=n, unit="frame", desc=f"{seq.name} [{args.mode}]", disable=args.quiet)
+    t_track = 0.0
+    with TraceWriter(out / "trace.jsonl", header) as writer:
+        for ft in track_sequence(setup.tracker, seq, box, args.start_frame, args.max_frames):
+            frames.append(ft)
+            writer.write(ft)
+            if len(frames) > 1:
+                t_track += ft.timings.total
+            bar.update(1)
+            bar.set_postfix(conf=f"{ft.confidence:.2f}", it=ft.n_iterations)
+    bar.close()
+    write_otb_boxes(out / "boxes.txt", boxes_xywh(frames))
+    summary = summarise(seq, frames, args.start_frame, t_track)
+    summary.update({"mode": args.mode, "seed": args.seed, "weights": setup.weights})
+    (out / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
+    line = (
+        f"{seq.name}: {summary['frames']} frames, {summary['fps']:.1f} fps, "
+        f"{summary['mean_iterations']:.2f} iterations/frame, "
+        f"{summary['failures']} failures"
+    )
+    if "auc" in summary:
+        line += f", AUC {summary['auc']:.3f}, mean IoU {summary['mean_iou']:.3f}"
+    print(line)
+    print(f"wrote {out / 'boxes.txt'}, {out / 'trace.jsonl'}, {out / 'summary.json'}")
+    return 0
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="timr", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
+    sub = parser.add_subparsers(dest="command", required=True)
+    track = sub.add_parser("track", help="track one target through a video or sequence")
+    track.add_argument("source", help="sequence folder, video file, or 'demo'")
+    track.add_argument(
+        "--box",
+        type=parse_box,
+        default=None,
+        help="initial box x,y,w,h (0-based pixels); default: ground truth",
+    )
+    track.add_argument("--start-frame", type=int, default=0)
+    track.add_argument("--mode", choices=("mt", "st"), default="mt")
+    track.add_argument("--weights", type=Path, default=None, help="checkpoint (.pt)")
+    track.add_argument("--seed", type=int, default=0)
+    track.add_argument("--max-frames", type=int, default=None)
+    track.add_argument("--out", type=Path, required=True)
+    track.add_argument("--quiet", action="store_true", help="no progress bar")
+    track.set_defaults(func=cmd_track)
+    return parser
+
+
+def main(argv: Seq[str] | None = None) -> int:
+    logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
+    args = build_parser().parse_args(argv)
+    start = time.perf_counter()
+    try:
+        code = int(args.func(args))
+    except KeyboardInterrupt:
+        print(
+            "interrupted: the trace written so far is complete up to the last frame",
+            file=sys.stderr,
+        )
+        return 130
+    log.debug("done in %.1fs", time.perf_counter() - start)
+    return code
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,78 @@
+"""Where networks come from: a checkpoint file, the shipped model, or a random backbone.
+
+Until an offline-trained model ships (``tracker_core/weights/timr_default.pt``), the
+default is a *random frozen backbone*: seeded Kaiming weights, each conv rescaled to
+unit-variance output on crops of synthetic frames. NOTES-cpu measured that this, with
+online adaptation, is a strong baseline on this CPU; it is also fully reproducible from
+the seed alone, so nothing has to be downloaded.
+"""
+
+from __future__ import annotations
+
+import functools
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from tracker_core.actions import Mode
+from tracker_core.network import (
+    Checkpoint,
+    ModelConfig,
+    TIMRNet,
+    build_network,
+    calibrate_backbone,
+    load_checkpoint,
+    random_backbone_init,
+    to_input,
+)
+from tracker_core.patches import crop_patches
+from tracker_core.synthetic import SyntheticConfig, make_sequence
+
+SHIPPED_WEIGHTS = Path(__file__).parent / "weights" / "timr_default.pt"
+RANDOM_BACKBONE_SEED = 0
+_CALIBRATION_CROPS = 96
+
+
+def calibration_crops(seed: int = 0, n: int = _CALIBRATION_CROPS) -> np.ndarray:
+    """(n, 107, 107, 3) crops of random boxes on a few synthetic frames (deterministic)."""
+    seq = make_sequence(SyntheticConfig(n_frames=8, seed=seed, blur=False))
+    rng = np.random.default_rng(seed)
+    h, w = seq.frames.shape[1:3]
+    crops = []
+    for i in range(n):
+        size = rng.uniform(30, 160, size=2)
+        box = np.array([rng.uniform(0, w), rng.uniform(0, h), *size])
+        crops.append(crop_patches(seq.frames[i % len(seq)], box)[0])
+    return np.stack(crops)
+
+
+@functools.lru_cache(maxsize=4)
+def _random_state(seed: int) -> dict[str, torch.Tensor]:
+    net = TIMRNet(ModelConfig())
+    random_backbone_init(net, seed)
+    calibrate_backbone(net.backbone, to_input(calibration_crops(seed)))
+    return {k: v.clone() for k, v in net.state_dict().items()}
+
+
+def random_checkpoint(seed: int = RANDOM_BACKBONE_SEED) -> Checkpoint:
+    """The calibrated random backbone (and random conv4-fc5) as a checkpoint."""
+    return Checkpoint(
+        config=ModelConfig(),
+        state_dict=dict(_random_state(seed)),
+        meta={"kind": "random-backbone", "seed": seed},
+    )
+
+
+def default_checkpoint() -> Checkpoint:
+    """The shipped model if there is one, else the seeded random backbone."""
+    if SHIPPED_WEIGHTS.exists():
+        return load_checkpoint(SHIPPED_WEIGHTS)
+    return random_checkpoint()
+
+
+def load_network(weights: Path | str | None, mode: Mode) -> tuple[TIMRNet, Checkpoint]:
+    """A network ready for online tracking in ``mode``; ``weights=None`` is the default."""
+    ckpt = default_checkpoint() if weights is None else load_checkpoint(weights)
+    net = build_network(ckpt, mode)
+    return net, ckpt

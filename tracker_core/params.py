@@ -1,0 +1,75 @@
+"""Every online-tracking hyper-parameter, in one frozen dataclass.
+
+Defaults are the thesis values (section numbers in the comments) or, where the thesis
+defers to MDNet/ADNet, py-MDNet's public tracking options. Values chosen by us (marked
+"ours") exist because the thesis is silent or because of the CPU budget; variants are made
+with ``dataclasses.replace``.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+from tracker_core.actions import SIGMA, Mode
+
+
+@dataclass(frozen=True, slots=True)
+class TrackerParams:
+    mode: Mode = "mt"
+    # --- refinement loop (3.5.1, Algorithm 1 lines 6-10)
+    sigma: float = SIGMA  # step: 0.03 of the previous iteration's box
+    max_iter: int = 20  # SPEC: default 20
+    # --- confidence and re-detection (3.5.5)
+    confidence_threshold: float = 0.5  # failure when q <= 0.5
+    n_candidates: int = 256  # re-detection candidates
+    candidate_trans: float = 0.6  # py-MDNet: gaussian, trans 0.6 x mean(w, h)
+    candidate_scale: float = 1.05  # py-MDNet: scale factor 1.05
+    candidate_trans_growth: float = 1.1  # py-MDNet: widen the search while failing ...
+    candidate_trans_limit: float = 1.5  # ... up to 1.5
+    # --- first frame (3.5.5)
+    # conv4-fc9 are trained for 30 iterations in the thesis, from offline-trained conv4-fc5;
+    # from a random conv4-fc5 (no offline training) 60 at lr 0.005 is what tracked (ours).
+    init_iterations: int = 60
+    init_transform_batch: int = 162  # 6 x 27 composite transformations per iteration
+    init_transform_pool: int = 486  # ours: samples drawn once, batches drawn from them
+    init_positives: int = 200  # ours (py-MDNet: 500); IoU >= 0.7
+    init_negatives: int = 1000  # ours (py-MDNet: 5000); IoU <= 0.5 at the first frame
+    init_negative_iou: float = 0.5  # SPEC: 0.5 at the first frame
+    # --- per-frame samples stored in the memories (3.5.5)
+    frame_negatives: int = 15  # 15 negatives per frame
+    frame_transform_samples: int = 27  # ours: one grid sample per composite label
+    positive_iou: float = 0.7  # SPEC: positives IoU >= 0.7
+    negative_iou: float = 0.3  # SPEC: negatives IoU <= 0.3
+    # --- memories and updates (3.5.3, Algorithm 1 lines 20-22)
+    short_memory_frames: int = 20  # mem_S
+    long_memory_frames: int = 1000  # mem_L
+    long_memory_keep: float = 0.34  # ours: share of a frame's samples kept once it is old
+    init_memory_positives: int = 50  # ours (py-MDNet n_pos_update): first-frame samples ...
+    init_memory_negatives: int = 200  # ... put in the memories (py-MDNet n_neg_update)
+    update_negative_trans: float = 2.0  # py-MDNet: per-frame negatives, uniform trans 2 ...
+    update_negative_scale: float = 1.3  # ... and scale 1.3
+    update_interval: int = 10  # s: long-memory update every 10 frames
+    update_iterations: int = 10  # 10 iterations per update
+    transform_batch: int = 81  # balanced 81-sample Transformation-Net batches
+    confidence_batch: int = 64  # 64-sample Confidence-Net batches ...
+    hard_negative_pool: int = 256  # ... negatives scored from a pool (py-MDNet: 1024) ...
+    hard_negatives: int = 32  # ... keeping the 32 most target-like
+    # --- optimiser (3.5.5): SGD, momentum 0.9, weight decay 0.0005. The thesis' lr 0.001
+    # assumes offline-trained conv4-fc5; 0.005 tracked better with a random one (ours).
+    lr_init: float = 0.005
+    lr_update: float = 0.005
+    head_lr_multiplier: float = 10.0  # py-MDNet: fc6 x10 (here fc6-fc9)
+    momentum: float = 0.9
+    weight_decay: float = 0.0005
+    grad_clip: float = 10.0  # py-MDNet
+    # --- shared features (ours: see tracker_core.patches)
+    search_margin_cells: int = 6  # room (x8 input px) for the box to move within a frame
+    max_region_px: int = 427  # cap of a search region side, input pixels
+
+    def __post_init__(self) -> None:
+        if self.mode not in ("mt", "st"):
+            raise ValueError(f"mode must be 'mt' or 'st', got {self.mode!r}")
+        if self.max_iter < 1:
+            raise ValueError("max_iter must be >= 1")
+        if not 0.0 < self.confidence_threshold < 1.0:
+            raise ValueError("confidence_threshold must be in (0, 1)")

@@ -1,0 +1,428 @@
+"""The online TIMR tracker (thesis Algorithm 1) and its ST (ADNet-style) variant.
+
+``initialize(frame, box)`` trains fresh heads on the first frame; ``track(frame)`` runs the
+refinement loop, scores the result, re-detects on failure, stores samples and updates the
+model. Both return a :class:`~tracker_core.trace.FrameTrace`: the tracker never draws,
+logs to a viewer, or writes files.
+
+Choices where Algorithm 1 is silent (all in :class:`~tracker_core.params.TrackerParams`):
+
+* Features of every box of a frame are bilinear samples of one dense conv3 map of a search
+  region (tracker_core.patches), computed once per frame and again only if a box leaves it.
+* The Confidence-Net score of every visited box comes from the same forward pass as its
+  refinement probabilities, so "every visited box with q > 0.5" needs no extra work.
+* The loop also stops when a step returns to a box visited on this frame (within a quarter
+  step): left-right-left cycles would otherwise run to ``max_iter`` (ADNet does the same).
+* When re-detection fails too, the frame keeps the previous estimate (py-MDNet), so a
+  lost target does not drag the box away.
+* Online updates optimise the Transformation-Net and Confidence-Net losses summed (the
+  offline alternation is kept for offline training).
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+
+from tracker_core import actions as act
+from tracker_core import sampling
+from tracker_core.boxes import Box, clip_cxcywh
+from tracker_core.memory import FrameSamples, Memories, SampleSet
+from tracker_core.network import TIMRNet, sample_cells, to_input
+from tracker_core.params import TrackerParams
+from tracker_core.patches import SearchRegion, as_rgb, region_around
+from tracker_core.trace import (
+    FrameTrace,
+    IterationTrace,
+    RedetectionTrace,
+    Timings,
+    UpdateReason,
+    UpdateTrace,
+)
+
+
+@dataclass
+class _FrameFeatures:
+    """Dense conv3 maps of the current frame, computed on demand."""
+
+    frame: np.ndarray
+    reference: np.ndarray  # sets the scale of every region of this frame
+    regions: list[tuple[SearchRegion, torch.Tensor]]
+    seconds: float = 0.0
+
+
+class TIMRTracker:
+    """One target, one sequence. Not thread-safe; make one per run."""
+
+    def __init__(self, net: TIMRNet, params: TrackerParams | None = None, seed: int = 0) -> None:
+        self.params = params or TrackerParams(mode=net.config.mode)
+        if self.params.mode != net.config.mode:
+            raise ValueError(
+                f"params mode {self.params.mode!r} != network mode {net.config.mode!r}"
+            )
+        self.net = net
+        self.seed = seed
+        self._rng = np.random.default_rng(seed)
+        torch.manual_seed(seed)  # dropout masks during online training
+        self._box: np.ndarray | None = None
+        self._frame_size = (0, 0)
+        self._frame_index = -1
+        self._trans = self.params.candidate_trans
+        self._memories = Memories(
+            self.params.short_memory_frames,
+            self.params.long_memory_frames,
+            self.params.long_memory_keep,
+            self._rng,
+        )
+        p = self.params
+        online = net.online_parameters()
+        head_ids = {
+            id(q) for h in [*net.transform_heads, *net.confidence_heads] for q in h.parameters()
+        }
+        body = [q for q in online if id(q) not in head_ids]
+        heads = [q for q in online if id(q) in head_ids]
+        for q in net.backbone.parameters():
+            q.requires_grad_(False)
+
+        def sgd(lr: float) -> torch.optim.SGD:
+            return torch.optim.SGD(
+                [{"params": body, "lr": lr}, {"params": heads, "lr": lr * p.head_lr_multiplier}],
+                lr=lr,
+                momentum=p.momentum,
+                weight_decay=p.weight_decay,
+            )
+
+        self._init_opt = sgd(p.lr_init)
+        self._update_opt = sgd(p.lr_update)
+
+    # ------------------------------------------------------------------ features
+    def _features(self, ff: _FrameFeatures, boxes: np.ndarray) -> torch.Tensor:
+        """(N, 512, 3, 3) conv3 features of cxcywh ``boxes`` on the current frame."""
+        boxes = np.asarray(boxes, dtype=np.float64).reshape(-1, 4)
+        for region, fmap in reversed(ff.regions):
+            if region.covers(boxes, tolerance=0.5).all():
+                return sample_cells(fmap, region.cell_grid(boxes))
+        region = region_around(
+            ff.reference, boxes, self.params.search_margin_cells, self.params.max_region_px
+        )
+        t0 = time.perf_counter()
+        with torch.no_grad():
+            fmap = self.net.backbone.dense(to_input(region.render(ff.frame)))
+        ff.seconds += time.perf_counter() - t0
+        ff.regions.append((region, fmap))
+        return sample_cells(fmap, region.cell_grid(boxes))
+
+    def _covered(self, ff: _FrameFeatures, boxes: np.ndarray) -> np.ndarray:
+        """Which boxes the frame's first region covers (samples are drawn inside it)."""
+        return ff.regions[0][0].covers(boxes) if ff.regions else np.ones(len(boxes), bool)
+
+    @torch.no_grad()
+    def _score(self, feats: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """Eval-mode heads: (transformation probabilities, confidence = P(target))."""
+        self.net.eval()
+        trans, conf = self.net(feats)
+        return trans.softmax(dim=-1), conf.softmax(dim=-1)[:, 1]
+
+    # ------------------------------------------------------------------ API
+    def initialize(self, frame: np.ndarray, box: Box, index: int = 0) -> FrameTrace:
+        """Train fresh fc6-fc9 (and conv4-fc5) on the first frame (Algorithm 1, lines 1-3)."""
+        t_start = time.perf_counter()
+        p = self.params
+        img = as_rgb(frame)
+        h, w = img.shape[:2]
+        self._frame_size = (w, h)
+        self.net.reset_heads()
+        target = clip_cxcywh(box.to_array(), w, h)[0]
+        ff = _FrameFeatures(img, target, [])
+        rng = self._rng
+        t0 = time.perf_counter()
+        t_samples, t_labels = sampling.transform_batch(
+            rng, target, p.init_transform_pool, p.mode, p.sigma
+        )
+        pos = sampling.positive_samples(rng, target, p.init_positives, p.positive_iou)
+        neg = sampling.negative_samples(rng, target, p.init_negatives, p.init_negative_iou)
+        # One region for everything: the reference box's scale, covering all samples.
+        self._features(ff, np.vstack([target[None], t_samples, pos, neg]))
+        region = ff.regions[0][0]
+        neg = neg[region.covers(neg, tolerance=0.5)]
+        data = SampleSet(
+            transform_features=self._features(ff, t_samples),
+            transform_labels=torch.from_numpy(t_labels),
+            positives=self._features(ff, pos),
+            negatives=self._features(ff, neg),
+            frames=1,
+        )
+        t_mem = time.perf_counter() - t0 - ff.seconds
+        update = self._train(
+            data,
+            p.init_iterations,
+            p.init_transform_batch,
+            self._init_opt,
+            "first_frame",
+            "initial",
+        )
+        keep = FrameSamples(
+            index=index,
+            transform_features=data.transform_features[: p.transform_batch].half(),
+            transform_labels=data.transform_labels[: p.transform_batch],
+            positives=data.positives[: p.init_memory_positives].half(),
+            negatives=data.negatives[: p.init_memory_negatives].half(),
+        )
+        self._memories.push(keep)
+        self._box = target
+        self._frame_index = index
+        _, conf = self._score(self._features(ff, target))
+        total = time.perf_counter() - t_start
+        return FrameTrace(
+            index=index,
+            start_box=target.copy(),
+            iterations=(),
+            box=target.copy(),
+            confidence=float(conf[0]),
+            failed=False,
+            update=update,
+            timings=Timings(features=ff.seconds, memory=t_mem, update=update.seconds, total=total),
+        )
+
+    def track(self, frame: np.ndarray, index: int | None = None) -> FrameTrace:
+        """One frame of Algorithm 1 (lines 5-22)."""
+        if self._box is None:
+            raise RuntimeError("call initialize() before track()")
+        t_start = time.perf_counter()
+        p = self.params
+        img = as_rgb(frame)
+        h, w = img.shape[:2]
+        if (w, h) != self._frame_size:
+            raise ValueError(
+                f"frame size {w}x{h} differs from the first frame's "
+                f"{self._frame_size[0]}x{self._frame_size[1]}"
+            )
+        index = self._frame_index + 1 if index is None else index
+        start = self._box.copy()
+        ff = _FrameFeatures(img, start, [])
+        # Lines 5-10: iterate refinements.
+        t0 = time.perf_counter()
+        iterations, box, conf = self._refine(ff, start)
+        t_refine = time.perf_counter() - t0 - ff.seconds
+        feat_refine = ff.seconds
+        # Lines 12-16: accept and remember.
+        t0 = time.perf_counter()
+        if conf > p.confidence_threshold:
+            self._trans = p.candidate_trans
+            visited = np.array(
+                [it.box_in for it in iterations if it.confidence > p.confidence_threshold] + [box]
+            )
+            self._memories.push(self._draw_frame_samples(ff, box, visited, index))
+        t_mem = time.perf_counter() - t0 - (ff.seconds - feat_refine)
+        # Lines 17-19: re-detection.
+        redetection = None
+        t0 = time.perf_counter()
+        feat_before = ff.seconds
+        if conf <= p.confidence_threshold:
+            redetection = self._redetect(ff, start)
+            best = redetection.candidates[redetection.chosen]
+            best_conf = float(redetection.scores[redetection.chosen])
+            if best_conf > conf:
+                box, conf = best, best_conf
+            if conf <= p.confidence_threshold:
+                box = start  # still lost: keep the last estimate (py-MDNet)
+            else:
+                self._trans = p.candidate_trans
+        t_redetect = time.perf_counter() - t0 - (ff.seconds - feat_before)
+        failed = conf <= p.confidence_threshold
+        # Lines 20-22: updates.
+        update = None
+        if failed:
+            update = self._update("failure")
+        elif index % p.update_interval == 0:
+            update = self._update("periodic")
+        self._box = box
+        self._frame_index = index
+        return FrameTrace(
+            index=index,
+            start_box=start,
+            iterations=tuple(iterations),
+            box=box.copy(),
+            confidence=float(conf),
+            failed=failed,
+            redetection=redetection,
+            update=update,
+            timings=Timings(
+                features=ff.seconds,
+                refine=t_refine,
+                redetect=t_redetect,
+                memory=t_mem,
+                update=0.0 if update is None else update.seconds,
+                total=time.perf_counter() - t_start,
+            ),
+        )
+
+    @property
+    def box(self) -> Box:
+        if self._box is None:
+            raise RuntimeError("tracker is not initialised")
+        return Box.from_array(self._box)
+
+    # ------------------------------------------------------------------ steps
+    def _refine(
+        self, ff: _FrameFeatures, start: np.ndarray
+    ) -> tuple[list[IterationTrace], np.ndarray, float]:
+        p = self.params
+        w, h = self._frame_size
+        box = start
+        iterations: list[IterationTrace] = []
+        conf = 0.0
+        stopped = False
+        visited = [box]
+        for _ in range(p.max_iter):
+            probs, q = self._score(self._features(ff, box))
+            chosen = probs[0].argmax(dim=-1).numpy()
+            conf = float(q[0])
+            new_box = clip_cxcywh(act.apply(p.mode, box, chosen, p.sigma), w, h)[0]
+            iterations.append(
+                IterationTrace(
+                    box_in=box,
+                    probabilities=probs[0].numpy().copy(),
+                    actions=tuple(int(a) for a in chosen),
+                    box_out=new_box,
+                    confidence=conf,
+                )
+            )
+            if act.is_stop(p.mode, chosen) or _revisits(new_box, visited, p.sigma):
+                stopped = True  # a cycle (e.g. left, right, left) would never end
+                break
+            box = new_box
+            visited.append(box)
+        if not stopped:  # max_iter reached: score the box we ended on (line 11)
+            _, q = self._score(self._features(ff, box))
+            conf = float(q[0])
+        return iterations, box, conf
+
+    def _draw_frame_samples(
+        self, ff: _FrameFeatures, box: np.ndarray, visited: np.ndarray, index: int
+    ) -> FrameSamples:
+        """Line 14: samples around the accepted box, labelled relative to it."""
+        p = self.params
+        rng = self._rng
+        t_samples, t_labels = sampling.transform_batch(
+            rng, box, p.frame_transform_samples, p.mode, p.sigma
+        )
+        keep = self._covered(ff, t_samples)
+        neg = sampling.negative_samples(
+            rng,
+            box,
+            p.frame_negatives * 20,
+            p.negative_iou,
+            p.update_negative_trans,
+            p.update_negative_scale,
+        )
+        neg = neg[self._covered(ff, neg)][: p.frame_negatives]
+        feats = self._features(ff, np.vstack([t_samples[keep], visited, neg]))
+        n_t, n_p = int(keep.sum()), len(visited)
+        return FrameSamples(
+            index=index,
+            transform_features=feats[:n_t].half(),
+            transform_labels=torch.from_numpy(t_labels[keep]),
+            positives=feats[n_t : n_t + n_p].half(),
+            negatives=feats[n_t + n_p :].half(),
+        )
+
+    def _redetect(self, ff: _FrameFeatures, around: np.ndarray) -> RedetectionTrace:
+        """Line 17: score Gaussian candidates around the last estimate, widening if lost."""
+        p = self.params
+        w, h = self._frame_size
+        cand = sampling.gaussian_samples(
+            self._rng, around, p.n_candidates, self._trans, p.candidate_scale
+        )
+        cand = clip_cxcywh(cand, w, h)
+        _, scores = self._score(self._features(ff, cand))
+        trace = RedetectionTrace(
+            candidates=cand,
+            scores=scores.numpy().astype(np.float32),
+            chosen=int(scores.argmax()),
+            search_scale=self._trans,
+        )
+        self._trans = min(self._trans * p.candidate_trans_growth, p.candidate_trans_limit)
+        return trace
+
+    def _update(self, reason: UpdateReason) -> UpdateTrace:
+        p = self.params
+        memory = self._memories.short if reason == "failure" else self._memories.long
+        return self._train(
+            memory.collect(),
+            p.update_iterations,
+            p.transform_batch,
+            self._update_opt,
+            reason,
+            "short" if reason == "failure" else "long",
+        )
+
+    def _train(
+        self,
+        data: SampleSet,
+        iterations: int,
+        transform_batch: int,
+        opt: torch.optim.Optimizer,
+        reason: UpdateReason,
+        memory: str,
+    ) -> UpdateTrace:
+        """SGD on conv4-fc9 from cached features; hard-negative mining for the confidences."""
+        t0 = time.perf_counter()
+        p = self.params
+        rng = self._rng
+        n_t, n_pos, n_neg = (len(data.transform_features), len(data.positives), len(data.negatives))
+        t_losses: list[float] = []
+        c_losses: list[float] = []
+        params = [q for g in opt.param_groups for q in g["params"]]
+        for _ in range(iterations):
+            if n_t == 0 or n_pos == 0 or n_neg == 0:
+                break
+            ti = torch.from_numpy(rng.choice(n_t, min(transform_batch, n_t), replace=False))
+            pi = torch.from_numpy(
+                rng.choice(n_pos, p.confidence_batch // 2, replace=n_pos < p.confidence_batch // 2)
+            )
+            pool = torch.from_numpy(
+                rng.choice(n_neg, min(p.hard_negative_pool, n_neg), replace=False)
+            )
+            _, neg_scores = self._score(data.negatives[pool])
+            hard = pool[neg_scores.topk(min(p.hard_negatives, len(pool))).indices]
+            self.net.train()
+            trans_logits, _ = self.net(data.transform_features[ti])
+            labels = data.transform_labels[ti]
+            t_loss = F.cross_entropy(
+                trans_logits.reshape(-1, trans_logits.shape[-1]), labels.reshape(-1)
+            )
+            conf_in = torch.cat([data.positives[pi], data.negatives[hard]])
+            conf_target = torch.cat(
+                [torch.ones(len(pi), dtype=torch.int64), torch.zeros(len(hard), dtype=torch.int64)]
+            )
+            _, conf_logits = self.net(conf_in)
+            c_loss = F.cross_entropy(conf_logits, conf_target)
+            opt.zero_grad(set_to_none=True)
+            (t_loss + c_loss).backward()
+            torch.nn.utils.clip_grad_norm_(params, p.grad_clip)
+            opt.step()
+            t_losses.append(float(t_loss.detach()))
+            c_losses.append(float(c_loss.detach()))
+        self.net.eval()
+        return UpdateTrace(
+            reason=reason,
+            memory=memory,  # type: ignore[arg-type]
+            memory_frames=data.frames,
+            transform_samples=n_t,
+            positives=n_pos,
+            negatives=n_neg,
+            transform_losses=tuple(t_losses),
+            confidence_losses=tuple(c_losses),
+            seconds=time.perf_counter() - t0,
+        )
+
+
+def _revisits(box: np.ndarray, visited: list[np.ndarray], sigma: float) -> bool:
+    """True if ``box`` is within a quarter step of a box already visited on this frame."""
+    tol = 0.25 * sigma * np.array([box[2], box[3], box[2], box[3]])
+    return any(bool(np.all(np.abs(box - v) <= tol)) for v in visited)
