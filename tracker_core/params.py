@@ -54,10 +54,11 @@ class TrackerParams:
     confidence_batch: int = 64  # 64-sample Confidence-Net batches ...
     hard_negative_pool: int = 256  # ... negatives scored from a pool (py-MDNet: 1024) ...
     hard_negatives: int = 32  # ... keeping the 32 most target-like
-    # --- optimiser (3.5.5): SGD, momentum 0.9, weight decay 0.0005. The thesis' lr 0.001
-    # assumes offline-trained conv4-fc5; 0.005 tracked better with a random one (ours).
+    # --- optimiser (3.5.5): SGD, momentum 0.9, weight decay 0.0005, lr 0.001. The first
+    # frame uses 0.005 (ours): a random conv4-fc5 has to learn from scratch there; updates
+    # at 0.005 made later frames diverge on synthetic sequences, 0.001 did not.
     lr_init: float = 0.005
-    lr_update: float = 0.005
+    lr_update: float = 0.001
     head_lr_multiplier: float = 10.0  # py-MDNet: fc6 x10 (here fc6-fc9)
     momentum: float = 0.9
     weight_decay: float = 0.0005

@@ -1,0 +1,137 @@
+"""The online tracker end to end on synthetic sequences (random backbone, online adaptation)."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+import pytest
+
+from tracker_core.boxes import Box, iou_cxcywh, xywh_to_cxcywh
+from tracker_core.network import ModelConfig, TIMRNet
+from tracker_core.params import TrackerParams
+from tracker_core.runner import create_tracker, track_sequence
+from tracker_core.synthetic import SyntheticConfig, make_sequence
+from tracker_core.tracker import TIMRTracker
+
+# A moving, scaling target without occluder or blur: what an online-adapted tracker with a
+# random backbone must follow. Fast params keep the test short; the algorithm is unchanged.
+EASY = SyntheticConfig(
+    n_frames=30,
+    seed=3,
+    speed=2.5,
+    occlusion=False,
+    blur=False,
+    illumination=False,
+    target_size=(70.0, 100.0),
+    camera_pan=0.0,
+)
+FAST = TrackerParams(init_positives=100, init_negatives=300, init_transform_pool=243)
+
+
+@pytest.fixture(scope="module")
+def easy():
+    return make_sequence(EASY)
+
+
+@pytest.fixture(scope="module")
+def runs(easy):
+    """One MT and one ST run over the easy sequence, shared by the tests that read them."""
+    return {mode: _run(easy, mode) for mode in ("mt", "st")}
+
+
+def _run(seq, mode: str, seed: int = 0, params: TrackerParams = FAST):
+    setup = create_tracker(mode, None, seed, params)
+    box = Box.from_xywh(*seq.groundtruth[0])
+    return list(track_sequence(setup.tracker, seq.to_sequence(), box))
+
+
+@pytest.mark.parametrize("mode", ["mt", "st"])
+def test_follows_synthetic_target_better_than_a_fixed_box(easy, runs, mode):
+    frames = runs[mode]
+    gt = xywh_to_cxcywh(easy.groundtruth)
+    tracked = iou_cxcywh(np.array([f.box for f in frames]), gt)[1:].mean()
+    fixed = iou_cxcywh(np.repeat(gt[:1], len(gt), axis=0), gt)[1:].mean()
+    assert fixed < 0.4  # the target really moves away
+    assert tracked > fixed + 0.25, (tracked, fixed)
+
+
+def test_trace_records_every_iteration_consistently(runs):
+    frames = runs["mt"]
+    assert frames[0].update is not None and frames[0].update.reason == "first_frame"
+    assert len(frames[0].update.transform_losses) == FAST.init_iterations
+    for f in frames[1:]:
+        assert 1 <= f.n_iterations <= FAST.max_iter
+        np.testing.assert_array_equal(f.iterations[0].box_in, f.start_box)
+        for a, b in zip(f.iterations, f.iterations[1:], strict=False):
+            np.testing.assert_array_equal(a.box_out, b.box_in)  # a chain of refinements
+        for it in f.iterations:
+            assert it.probabilities.shape == (3, 3)
+            np.testing.assert_allclose(it.probabilities.sum(axis=1), 1.0, atol=1e-5)
+            assert list(it.actions) == list(it.probabilities.argmax(axis=1))
+        if f.redetection is None:  # accepted: the refined box is the result
+            last = f.iterations[-1]
+            assert np.array_equal(f.box, last.box_in) or np.array_equal(f.box, last.box_out)
+            assert f.confidence > 0.5 and not f.failed
+        else:  # re-detection runs exactly when the refined box scored <= 0.5
+            assert f.redetection.candidates.shape == (256, 4)
+        if f.update is not None and f.update.reason == "periodic":
+            assert f.index % FAST.update_interval == 0
+        assert f.timings.total >= f.timings.features
+
+
+def test_same_seed_same_run_and_other_seed_differs(easy):
+    short = make_sequence(dataclasses.replace(EASY, n_frames=8))
+    a = _run(short, "mt", seed=1)
+    b = _run(short, "mt", seed=1)
+    c = _run(short, "mt", seed=2)
+    boxes = [np.array([f.box for f in run]) for run in (a, b, c)]
+    np.testing.assert_array_equal(boxes[0], boxes[1])
+    assert [f.update.transform_losses for f in a[:1]] == [f.update.transform_losses for f in b[:1]]
+    assert a[0].update.transform_losses != c[0].update.transform_losses
+
+
+def test_failure_triggers_redetection_with_256_candidates(easy):
+    """A frame of pure noise cannot look like the target: re-detection must run."""
+    frames = easy.frames
+    setup = create_tracker("mt", None, 0, FAST)
+    setup.tracker.initialize(frames[0], Box.from_xywh(*easy.groundtruth[0]))
+    setup.tracker.track(frames[1])
+    noise = np.random.default_rng(0).integers(0, 256, frames[2].shape, dtype=np.uint8)
+    ft = setup.tracker.track(noise)
+    assert ft.confidence <= 0.5 and ft.failed
+    assert ft.redetection is not None
+    assert ft.redetection.candidates.shape == (256, 4)
+    assert ft.redetection.scores.shape == (256,)
+    assert ft.redetection.chosen == int(np.argmax(ft.redetection.scores))
+    assert ft.update is not None and ft.update.reason == "failure" and ft.update.memory == "short"
+    np.testing.assert_array_equal(ft.box, ft.start_box)  # lost: keep the last estimate
+
+
+def test_st_mode_uses_eleven_actions(runs):
+    for f in runs["st"][1:]:
+        for it in f.iterations:
+            assert it.probabilities.shape == (1, 11) and len(it.actions) == 1
+
+
+def test_rejects_misuse(easy):
+    net = TIMRNet(ModelConfig(mode="mt"))
+    with pytest.raises(ValueError, match="mode"):
+        TIMRTracker(net, TrackerParams(mode="st"))
+    tracker = TIMRTracker(net, FAST)
+    with pytest.raises(RuntimeError, match="initialize"):
+        tracker.track(easy.frames[0])
+    tracker.initialize(easy.frames[0], Box.from_xywh(*easy.groundtruth[0]))
+    with pytest.raises(ValueError, match="frame size"):
+        tracker.track(easy.frames[0][:100])
+
+
+def test_box_partly_outside_the_frame_and_grayscale_frames(easy):
+    gray = easy.frames[:4].mean(axis=3).astype(np.uint8)  # HxW frames
+    setup = create_tracker("mt", None, 0, FAST)
+    h, w = gray.shape[1:]
+    first = setup.tracker.initialize(gray[0], Box(w - 10.0, 20.0, 80.0, 60.0))
+    assert 0 <= first.box[0] <= w and 0 <= first.box[1] <= h
+    for frame in gray[1:]:
+        ft = setup.tracker.track(frame)
+        assert np.isfinite(ft.box).all() and 0 <= ft.box[0] <= w and 0 <= ft.box[1] <= h
