@@ -81,11 +81,13 @@ def main() -> int:
             f"{np.mean([r['mean_iterations'] for r in rs]):.2f}, AUC "
             f"{np.mean([r.get('auc', np.nan) for r in rs]):.3f}"
         )
-    mt = [r for r in results if r["mode"] == "mt"]
-    st = [r for r in results if r["mode"] == "st"]
+
+    def mean(mode: str, key: str) -> float:
+        return float(np.mean([r[key] for r in results if r["mode"] == mode]))
+
     print(
-        f"MT/ST ratios: fps {np.mean([r['fps'] for r in mt]) / np.mean([r['fps'] for r in st]):.2f}"
-        f", iterations {np.mean([r['mean_iterations'] for r in mt]) / max(np.mean([r['mean_iterations'] for r in st]), 1e-9):.2f}"
+        f"MT/ST ratios: fps {mean('mt', 'fps') / mean('st', 'fps'):.2f}, iterations "
+        f"{mean('mt', 'mean_iterations') / max(mean('st', 'mean_iterations'), 1e-9):.2f}"
     )
     if args.json:
         args.json.write_text(
