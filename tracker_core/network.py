@@ -108,7 +108,7 @@ class Backbone(nn.Module):
         return F.relu(self.conv3(x))
 
     def dense(self, region: torch.Tensor) -> torch.Tensor:
-        """(1, 3, 107+8a, 107+8b) region -> (1, 512, b+3, a+3) conv3 map at stride 8."""
+        """(1, 3, 107+8b, 107+8a) region -> (1, 512, b+5, a+5) conv3 map at stride 8."""
         x = max_pool_3x3(self._lrn(F.relu(self.conv1(region))), 2)
         x = max_pool_3x3(self._lrn(F.relu(self.conv2(x))), 1)
         return F.relu(F.conv2d(x, self.conv3.weight, self.conv3.bias, dilation=2))

@@ -140,7 +140,7 @@ class SearchRegion:
         grid[..., 1] = row[:, :, None]
         return grid
 
-    def covers(self, boxes: np.ndarray, tolerance: float = 0.0) -> np.ndarray:
+    def covers(self, boxes: np.ndarray, tolerance: float = 1e-6) -> np.ndarray:
         """(N,) True where all 3x3 cells of a box lie inside the dense map."""
         g = self.cell_grid(boxes)
         cols, rows = self.cells
@@ -154,9 +154,10 @@ def _cells(input_px: int) -> int:
 
 
 def _snap_size(input_px: float, max_px: int) -> int:
-    """Round up to PATCH_SIZE + k * DENSE_STRIDE, capped at max_px."""
+    """Round up to PATCH_SIZE + k * DENSE_STRIDE, capped at the largest such size <= max_px."""
     k = max(0, math.ceil((input_px - PATCH_SIZE) / DENSE_STRIDE - 1e-9))
-    return int(min(PATCH_SIZE + DENSE_STRIDE * k, max(max_px, PATCH_SIZE)))
+    k_max = max(0, (max_px - PATCH_SIZE) // DENSE_STRIDE)
+    return PATCH_SIZE + DENSE_STRIDE * min(k, k_max)
 
 
 def region_around(

@@ -168,7 +168,8 @@ def transform_batch(
         if mode == "mt":
             request = np.repeat(np.arange(N_COMPOSITE), need * 2)
         else:  # ST labels are not known by construction: draw broadly, then sort.
-            request = rng.integers(0, N_COMPOSITE, size=max(int(need.sum()) * 6, 64))
+            # one-step ADNet classes come from ~2 % of draws: draw plenty (cheap numpy).
+            request = rng.integers(0, N_COMPOSITE, size=max(int(need.sum()) * 40, 512))
             request[:8] = composite_index(np.full((1, 3), NULL_ACTION))[0]
         cand = grid_samples(rng, reference, request, sigma, max_steps)
         if mode == "mt":

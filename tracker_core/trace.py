@@ -225,6 +225,7 @@ class TraceWriter:
         self.path.parent.mkdir(parents=True, exist_ok=True)
         self._fh: IO[str] = self.path.open("w", encoding="utf-8")
         self._fh.write(_dumps({"header": header.to_json()}) + "\n")
+        self._fh.flush()  # readers of a live run need the header before the first frame
 
     def write(self, frame: FrameTrace) -> None:
         self._fh.write(_dumps(frame.to_json()) + "\n")
