@@ -11,6 +11,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 from tracker_core.actions import SIGMA, Mode
+from tracker_core.patches import BOX_CELL_STRIDE
 
 
 @dataclass(frozen=True, slots=True)
@@ -28,7 +29,7 @@ class TrackerParams:
     candidate_trans_limit: float = 1.5  # ... up to 1.5
     # --- first frame (3.5.5)
     # conv4-fc9 are trained for 30 iterations in the thesis, from offline-trained conv4-fc5;
-    # from a random conv4-fc5 (no offline training) 60 at lr 0.005 is what tracked (ours).
+    # from a random conv4-fc5 (no offline training) 60 is what tracked (ours, see lr_init).
     init_iterations: int = 60
     init_transform_batch: int = 162  # 6 x 27 composite transformations per iteration
     init_transform_pool: int = 486  # ours: samples drawn once, batches drawn from them
@@ -55,15 +56,17 @@ class TrackerParams:
     hard_negative_pool: int = 256  # ... negatives scored from a pool (py-MDNet: 1024) ...
     hard_negatives: int = 32  # ... keeping the 32 most target-like
     # --- optimiser (3.5.5): SGD, momentum 0.9, weight decay 0.0005, lr 0.001. The first
-    # frame uses 0.005 (ours): a random conv4-fc5 has to learn from scratch there; updates
-    # at 0.005 made later frames diverge on synthetic sequences, 0.001 did not.
-    lr_init: float = 0.005
+    # frame uses 0.002 for 60 iterations (ours): a random conv4-fc5 has to learn from scratch
+    # there (0.001/30 left the heads near chance, 0.005 was unstable on small targets);
+    # updates at 0.005 made later frames diverge on synthetic sequences, 0.001 did not.
+    lr_init: float = 0.002
     lr_update: float = 0.001
     head_lr_multiplier: float = 10.0  # py-MDNet: fc6 x10 (here fc6-fc9)
     momentum: float = 0.9
     weight_decay: float = 0.0005
     grad_clip: float = 10.0  # py-MDNet
     # --- shared features (ours: see tracker_core.patches)
+    cell_stride: float = BOX_CELL_STRIDE  # conv3 cells on the box edges (patches.py)
     search_margin_cells: int = 6  # room (x8 input px) for the box to move within a frame
     max_region_px: int = 427  # cap of a search region side, input pixels
 

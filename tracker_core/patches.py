@@ -11,7 +11,9 @@ a reference box onto a 107-pixel crop, runs the backbone densely over it (stride
 :mod:`tracker_core.network`) and bilinearly samples the 3x3 conv3 cells of every box from
 that map. :class:`SearchRegion` holds the mapping; for a box of the reference size whose
 crop is offset from the region origin by a multiple of 8 input pixels the sampled features
-equal the per-crop features exactly (tested), and in between they interpolate.
+equal the per-crop features exactly (tested), and in between they interpolate. The tracker
+samples the cells on the box's edges rather than at the crop's own cell positions, which is
+what makes a 3 % scale change visible (see BOX_CELL_STRIDE).
 """
 
 from __future__ import annotations
@@ -31,6 +33,11 @@ DENSE_STRIDE = 8
 CELL_OFFSET = 37
 CROP_CELL_STRIDE = 16
 CROP_CELLS = 3
+#: Cell spacing that puts the outer cells on the box edges: (107 - 2 * 16) / 2 crop pixels.
+#: With the crop's own spacing (16) a 3 % scale change moves the outer cells by 0.6 % of the
+#: box and the scale head stayed at chance (33 %) on training sequences; on the edges it
+#: reached 60-80 % (measured, first frame of 4 data/train sequences).
+BOX_CELL_STRIDE = (PATCH_SIZE - 2 * PADDING) / 2
 DENSE_CELLS_PER_CROP = 5  # a 107-px crop spans 5 dense cells; its 3 conv3 cells are 0, 2, 4
 
 
@@ -125,11 +132,17 @@ class SearchRegion:
             (self.width, self.height),
         )
 
-    def cell_grid(self, boxes: np.ndarray) -> np.ndarray:
-        """(N, 3, 3, 2) dense-map coordinates (col, row) of each box's 3x3 conv3 cells."""
+    def cell_grid(self, boxes: np.ndarray, cell_stride: float = CROP_CELL_STRIDE) -> np.ndarray:
+        """(N, 3, 3, 2) dense-map coordinates (col, row) of each box's 3x3 conv3 cells.
+
+        ``cell_stride`` is the cells' spacing in crop pixels: 16 reproduces the crop
+        network's own cells (at +-0.19 w around the centre); the tracker samples them at
+        the box's corners, edge midpoints and centre instead (BOX_CELL_STRIDE).
+        """
         b = np.asarray(boxes, dtype=np.float64).reshape(-1, 4)
         pad = padded_size(b)
-        offsets = CELL_OFFSET + 0.5 + CROP_CELL_STRIDE * np.arange(CROP_CELLS)  # crop pixels
+        # Crop-pixel positions of the cells, centred on the crop (53.5 +- stride).
+        offsets = PATCH_SIZE / 2 + cell_stride * (np.arange(CROP_CELLS) - 1)
         # Frame position of each crop cell centre, then input pixel index, then cell index.
         fx = (b[:, 0:1] - pad[:, 0:1] / 2) + offsets[None, :] * pad[:, 0:1] / PATCH_SIZE
         fy = (b[:, 1:2] - pad[:, 1:2] / 2) + offsets[None, :] * pad[:, 1:2] / PATCH_SIZE
@@ -140,9 +153,11 @@ class SearchRegion:
         grid[..., 1] = row[:, :, None]
         return grid
 
-    def covers(self, boxes: np.ndarray, tolerance: float = 1e-6) -> np.ndarray:
+    def covers(
+        self, boxes: np.ndarray, tolerance: float = 1e-6, cell_stride: float = CROP_CELL_STRIDE
+    ) -> np.ndarray:
         """(N,) True where all 3x3 cells of a box lie inside the dense map."""
-        g = self.cell_grid(boxes)
+        g = self.cell_grid(boxes, cell_stride)
         cols, rows = self.cells
         inside_x = (g[..., 0] >= -tolerance) & (g[..., 0] <= cols - 1 + tolerance)
         inside_y = (g[..., 1] >= -tolerance) & (g[..., 1] <= rows - 1 + tolerance)
@@ -161,7 +176,11 @@ def _snap_size(input_px: float, max_px: int) -> int:
 
 
 def region_around(
-    reference: np.ndarray, boxes: np.ndarray | None = None, margin_cells: int = 0, max_px: int = 427
+    reference: np.ndarray,
+    boxes: np.ndarray | None = None,
+    margin_cells: int = 0,
+    max_px: int = 427,
+    cell_stride: float = CROP_CELL_STRIDE,
 ) -> SearchRegion:
     """The smallest region at the reference box's scale whose map covers ``boxes``.
 
@@ -176,7 +195,10 @@ def region_around(
     pp = padded_size(pts)
     lo = (pts[:, :2] - pp / 2).min(axis=0)
     hi = (pts[:, :2] + pp / 2).max(axis=0)
-    span = (hi - lo) / fpp + 2 * margin_cells * DENSE_STRIDE  # input pixels
+    # Cells further out than the crop's own need context beyond the crop window: a cell's
+    # centre must sit CELL_OFFSET pixels inside the region.
+    edge = max(0.0, CELL_OFFSET + 0.5 - (PATCH_SIZE / 2 - cell_stride))
+    span = (hi - lo) / fpp + 2 * (margin_cells * DENSE_STRIDE + edge)  # input pixels
     width = _snap_size(span[0], max_px)
     height = _snap_size(span[1], max_px)
     centre = (lo + hi) / 2

@@ -103,22 +103,24 @@ class TIMRTracker:
     def _features(self, ff: _FrameFeatures, boxes: np.ndarray) -> torch.Tensor:
         """(N, 512, 3, 3) conv3 features of cxcywh ``boxes`` on the current frame."""
         boxes = np.asarray(boxes, dtype=np.float64).reshape(-1, 4)
+        stride = self.params.cell_stride
         for region, fmap in reversed(ff.regions):
-            if region.covers(boxes, tolerance=0.5).all():
-                return sample_cells(fmap, region.cell_grid(boxes))
-        region = region_around(
-            ff.reference, boxes, self.params.search_margin_cells, self.params.max_region_px
-        )
+            if region.covers(boxes, tolerance=0.5, cell_stride=stride).all():
+                return sample_cells(fmap, region.cell_grid(boxes, stride))
+        p = self.params
+        region = region_around(ff.reference, boxes, p.search_margin_cells, p.max_region_px, stride)
         t0 = time.perf_counter()
         with torch.no_grad():
             fmap = self.net.backbone.dense(to_input(region.render(ff.frame)))
         ff.seconds += time.perf_counter() - t0
         ff.regions.append((region, fmap))
-        return sample_cells(fmap, region.cell_grid(boxes))
+        return sample_cells(fmap, region.cell_grid(boxes, stride))
 
     def _covered(self, ff: _FrameFeatures, boxes: np.ndarray) -> np.ndarray:
         """Which boxes the frame's first region covers (samples are drawn inside it)."""
-        return ff.regions[0][0].covers(boxes) if ff.regions else np.ones(len(boxes), bool)
+        if not ff.regions:
+            return np.ones(len(boxes), bool)
+        return ff.regions[0][0].covers(boxes, cell_stride=self.params.cell_stride)
 
     @torch.no_grad()
     def _score(self, feats: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
@@ -148,7 +150,7 @@ class TIMRTracker:
         # One region for everything: the reference box's scale, covering all samples.
         self._features(ff, np.vstack([target[None], t_samples, pos, neg]))
         region = ff.regions[0][0]
-        neg = neg[region.covers(neg, tolerance=0.5)]
+        neg = neg[region.covers(neg, tolerance=0.5, cell_stride=p.cell_stride)]
         data = SampleSet(
             transform_features=self._features(ff, t_samples),
             transform_labels=torch.from_numpy(t_labels),
