@@ -1,4 +1,5 @@
-"""Readers for tracking sequences on disk: image folders (OTB, UAV123, TC-128, VOT) and videos.
+"""Readers for tracking sequences on disk: image folders (OTB, UAV123, TC-128, VOT, GOT-10k,
+LaSOT) and videos.
 
 A :class:`Sequence` is a name, its ground truth and a :class:`FrameSource` (image files, a
 video file or an in-memory array), so the tracker, the trainer and the studio see every
@@ -20,6 +21,19 @@ On-disk conventions, converted on the way in (and out, for :func:`write_otb_boxe
 - VOT (``color/`` or a ``sequence`` file, or images in the folder itself next to a
   ``groundtruth.txt`` and no ``img/``) boxes are **0-based**, either ``x,y,w,h`` or an
   8-value polygon ``x1,y1,...,x4,y4`` that is replaced by its axis-aligned bounding box.
+- GOT-10k (``root/{train,val,test}/GOT-10k_Val_000001/00000001.jpg`` + ``groundtruth.txt``,
+  recognised by its ``absence.label``, ``cover.label``, ``cut_by_image.label`` or
+  ``meta_info.ini``, or by a ``GOT-10k_<Split>_<n>`` folder name) boxes are ``x,y,w,h`` used
+  **as they are** (0-based), as the official GOT-10k toolkit does. A frame is absent (NaN
+  row) where ``absence.label`` is 1 or ``cover.label`` is 0 (no part visible): the same
+  frames the toolkit leaves out of its evaluation (``covers > 0``). The test split only has
+  the first frame's box: every sequence has as many frames as images, rows past the given
+  boxes are NaN (not annotated). ``list.txt`` is not needed: sequences are found by folder.
+- LaSOT (``root/<class>/<class>-<n>/img/00000001.jpg`` + ``groundtruth.txt``, recognised by
+  ``full_occlusion.txt``, ``out_of_view.txt`` or ``nlp.txt``) boxes are ``x,y,w,h`` with
+  **1-based** pixels. A frame is absent (NaN row) where ``full_occlusion.txt`` or
+  ``out_of_view.txt`` is 1 (these files hold one 0/1 flag per frame, separated by commas or
+  line breaks). Without those files such a folder reads as TC-128 (also 1-based).
 - Values are separated by commas, tabs or spaces (any mix, split on ``[,\\s]+``); CRLF and
   a missing final newline are fine; blank lines at the end are ignored, a blank or malformed
   line before the end raises :class:`SequenceError` naming the file and line. A row whose
@@ -91,6 +105,11 @@ IMAGE_SUFFIXES = frozenset(
 _SPLIT = re.compile(r"[,\s]+")
 _NUMBERED_OTB = re.compile(r"^groundtruth_rect\.(\d+)\.txt$")
 _DIGITS = re.compile(r"(\d+)")
+_GOT10K_NAME = re.compile(r"^GOT-10k_(Train|Val|Test)_\d+$")
+#: Files only a GOT-10k sequence folder has (the test split has none of them).
+_GOT10K_MARKERS = ("absence.label", "cover.label", "cut_by_image.label", "meta_info.ini")
+#: Files only a LaSOT sequence folder has.
+_LASOT_MARKERS = ("full_occlusion.txt", "out_of_view.txt", "nlp.txt")
 # Enough digits that adding 1 to any float64's shortest repr is exact (|exponent| <= 324).
 _DECIMAL_PREC = 400
 
@@ -600,6 +619,8 @@ class Layout(enum.Enum):
     OTB = "otb"
     TC128 = "tc128"
     VOT = "vot"
+    GOT10K = "got10k"
+    LASOT = "lasot"
     IMAGES = "images"  # an image folder without ground truth
     VIDEO = "video"
 
@@ -614,7 +635,7 @@ class _Plan:
 
     @property
     def one_based(self) -> bool:
-        return self.layout in (Layout.OTB, Layout.TC128)
+        return self.layout in (Layout.OTB, Layout.TC128, Layout.LASOT)
 
 
 def _natural_key(path: Path) -> tuple[tuple[int, int | str], ...]:
@@ -653,6 +674,10 @@ def _vot_image_dir(folder: Path) -> Path:
     return color if color.is_dir() else folder
 
 
+def _has_any(folder: Path, names: tuple[str, ...]) -> bool:
+    return any((folder / n).is_file() for n in names)
+
+
 def _plan(folder: Path) -> _Plan | None:
     """Detect a folder's layout (see the module doc); None when it holds no frames."""
     name = folder.name
@@ -676,6 +701,14 @@ def _plan(folder: Path) -> _Plan | None:
     otb_gt = folder / "groundtruth_rect.txt"
     if otb_gt.is_file():
         return _Plan(Layout.OTB, images, ((name, otb_gt),))
+    if in_img and vot_gt.is_file() and _has_any(folder, _LASOT_MARKERS):
+        return _Plan(Layout.LASOT, images, ((name, vot_gt),))
+    if (
+        not in_img
+        and vot_gt.is_file()
+        and (_GOT10K_NAME.match(name) or _has_any(folder, _GOT10K_MARKERS))
+    ):
+        return _Plan(Layout.GOT10K, images, ((name, vot_gt),))
     if in_img:
         tc_gt = folder / f"{name}_gt.txt"
         if not tc_gt.is_file():
@@ -756,6 +789,54 @@ def load_sequences(path: Path | str) -> list[Sequence]:
     return _load_plan(path, plan)
 
 
+def read_flags(path: Path, n: int) -> np.ndarray:
+    """A per-frame integer label file (GOT-10k ``*.label``, LaSOT ``full_occlusion.txt``) as
+    ``(n,)`` int64: values split on commas and whitespace, one per frame. A shorter file is
+    padded with 0 and a longer one cut, with a warning."""
+    try:
+        text = path.read_bytes().decode("utf-8-sig").strip()
+        values = np.array([int(float(t)) for t in _SPLIT.split(text) if t], dtype=np.int64)
+    except (OSError, UnicodeDecodeError, ValueError, OverflowError) as exc:
+        raise SequenceError(f"{path}: cannot read per-frame labels ({exc})") from exc
+    if len(values) != n:
+        logger.warning("%s: %d labels for %d frames", path, len(values), n)
+        values = np.concatenate([values, np.zeros(max(0, n - len(values)), np.int64)])[:n]
+    return values
+
+
+def _absent(folder: Path, layout: Layout, n: int) -> np.ndarray:
+    """``(n,)`` bool: frames whose target the layout's label files mark as not visible."""
+    absent = np.zeros(n, dtype=bool)
+    if layout is Layout.GOT10K:
+        flagged = {"absence.label": 1, "cover.label": 0}
+    elif layout is Layout.LASOT:
+        flagged = {"full_occlusion.txt": 1, "out_of_view.txt": 1}
+    else:
+        return absent
+    for file_name, value in flagged.items():
+        path = folder / file_name
+        if path.is_file():
+            absent |= read_flags(path, n) == value
+    return absent
+
+
+def _load_boxes(path: Path, plan: _Plan, box_file: Path) -> np.ndarray:
+    n_images = len(plan.images)
+    polygons = plan.layout is Layout.VOT
+    boxes = read_boxes(box_file, one_based=plan.one_based, allow_polygon=polygons)
+    if plan.layout is Layout.GOT10K:
+        # Every image is a frame: the test split gives the first box only.
+        if len(boxes) == 0:
+            raise SequenceError(f"{box_file}: no boxes")
+        padded = _nan_boxes(n_images)
+        padded[: min(len(boxes), n_images)] = boxes[:n_images]
+        boxes = padded
+    else:
+        boxes = _fit(boxes, n_images, box_file)
+    boxes[_absent(path, plan.layout, len(boxes))] = np.nan
+    return boxes
+
+
 def _load_plan(path: Path, plan: _Plan) -> list[Sequence]:
     source = ImageFolderFrames(plan.images)
     sequences = []
@@ -763,33 +844,41 @@ def _load_plan(path: Path, plan: _Plan) -> list[Sequence]:
         if box_file is None:
             boxes = _nan_boxes(len(plan.images))
         else:
-            polygons = plan.layout is Layout.VOT
-            boxes = read_boxes(box_file, one_based=plan.one_based, allow_polygon=polygons)
-            boxes = _fit(boxes, len(plan.images), box_file)
+            boxes = _load_boxes(path, plan, box_file)
         sequences.append(Sequence(name, boxes, source))
     logger.debug("%s: %s layout, %d sequence(s)", path, plan.layout.value, len(sequences))
     return sequences
 
 
-def find_sequences(root: Path | str) -> list[Sequence]:
-    """All sequences under a dataset root: its sequence subfolders and video files, by name.
+def find_sequences(root: Path | str, max_depth: int = 3) -> list[Sequence]:
+    """All sequences under a dataset root: its sequence folders and video files, by name.
 
-    Subfolders that are not sequences (no images) and hidden entries are skipped; a folder
-    that is a sequence but malformed raises, rather than silently shrinking the dataset.
+    Folders that are not sequences themselves (no images) are searched in turn, down to
+    ``max_depth`` levels below ``root``, so nested layouts are found too: GOT-10k's split
+    folders (``root/val/GOT-10k_Val_000001``), LaSOT's class folders
+    (``root/airplane/airplane-1``). A sequence folder is never searched inside. Each level
+    is in name order; hidden entries are skipped; a folder that is a sequence but malformed
+    raises, rather than silently shrinking the dataset.
     """
     root = Path(root)
     if not root.is_dir():
         raise SequenceError(f"{root}: not a folder")
+    return _find(root, max_depth)
+
+
+def _find(folder: Path, depth: int) -> list[Sequence]:
     sequences: list[Sequence] = []
-    for child in sorted(root.iterdir(), key=lambda p: p.name):
+    for child in sorted(folder.iterdir(), key=lambda p: p.name):
         if child.name.startswith("."):
             continue
         if child.is_dir():
             plan = _plan(child)
-            if plan is None:
-                logger.debug("%s: not a sequence, skipped", child)
-            else:
+            if plan is not None:
                 sequences.extend(_load_plan(child, plan))
+            elif depth > 1:
+                sequences.extend(_find(child, depth - 1))
+            else:
+                logger.debug("%s: not a sequence, skipped", child)
         elif child.suffix.lower() in VIDEO_SUFFIXES:
             sequences.append(load_video(child))
     return sequences

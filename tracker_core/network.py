@@ -129,19 +129,29 @@ class TIMRNet(nn.Module):
         self.confidence_heads = nn.ModuleList(
             nn.Linear(config.fc_dim, 2) for _ in range(config.n_domains)
         )
-        self.dropout = nn.Dropout(config.dropout)
-        self.reset_heads()
+        # Dropout masks come from this generator, not torch's global one, so concurrent runs
+        # in one process stay reproducible from their own seeds (TIMRTracker sets it).
+        self.dropout_generator = torch.Generator().manual_seed(0)
+        self.reset_heads(torch.Generator().manual_seed(0))
 
-    def reset_heads(self) -> None:
+    def reset_heads(self, generator: torch.Generator | None = None) -> None:
         """Fresh fc6-fc9 (Algorithm 1, line 1): MDNet's N(0, 0.01) weights, zero bias."""
-        for head in [*self.transform_heads, *self.confidence_heads]:
-            nn.init.normal_(head.weight, std=0.01)
-            nn.init.zeros_(head.bias)
+        with torch.no_grad():
+            for head in [*self.transform_heads, *self.confidence_heads]:
+                head.weight.normal_(0.0, 0.01, generator=generator)
+                head.bias.zero_()
 
     def embed(self, features: torch.Tensor) -> torch.Tensor:
         """(N, 512, 3, 3) conv3 features -> (N, fc_dim) fc5 activations."""
         x = F.relu(self.conv4(features.flatten(1)))
         return F.relu(self.fc5(self.dropout(x)))
+
+    def dropout(self, x: torch.Tensor) -> torch.Tensor:
+        p = self.config.dropout
+        if not self.training or p == 0.0:
+            return x
+        keep = torch.empty_like(x).bernoulli_(1.0 - p, generator=self.dropout_generator)
+        return x * keep / (1.0 - p)
 
     def heads(self, embedding: torch.Tensor, domain: int = 0) -> tuple[torch.Tensor, torch.Tensor]:
         """-> (transformation logits (N, groups, actions), confidence logits (N, 2))."""
@@ -224,7 +234,7 @@ def random_backbone_init(net: TIMRNet, seed: int) -> None:
                 )
                 if module.bias is not None:
                     module.bias.zero_()
-    net.reset_heads()
+    net.reset_heads(gen)
 
 
 @dataclass(frozen=True, slots=True)

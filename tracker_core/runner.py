@@ -8,7 +8,6 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
-import torch
 
 from tracker_core import actions as act
 from tracker_core.actions import Mode
@@ -35,7 +34,6 @@ def create_tracker(
     params: TrackerParams | None = None,
 ) -> TrackerSetup:
     """A fresh tracker; ``weights=None`` uses the shipped/default model."""
-    torch.manual_seed(seed)
     net, ckpt = load_network(weights, mode)
     params = dataclasses.replace(params, mode=mode) if params else TrackerParams(mode=mode)
     return TrackerSetup(

@@ -67,7 +67,9 @@ class TIMRTracker:
         self.net = net
         self.seed = seed
         self._rng = np.random.default_rng(seed)
-        torch.manual_seed(seed)  # dropout masks during online training
+        # torch randomness of this run (fresh heads, dropout masks) from its own generator.
+        self._torch_rng = torch.Generator().manual_seed(seed)
+        net.dropout_generator = self._torch_rng
         self._box: np.ndarray | None = None
         self._frame_size = (0, 0)
         self._frame_index = -1
@@ -137,7 +139,7 @@ class TIMRTracker:
         img = as_rgb(frame)
         h, w = img.shape[:2]
         self._frame_size = (w, h)
-        self.net.reset_heads()
+        self.net.reset_heads(self._torch_rng)
         target = clip_cxcywh(box.to_array(), w, h)[0]
         ff = _FrameFeatures(img, target, [])
         rng = self._rng
