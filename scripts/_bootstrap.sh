@@ -18,6 +18,9 @@ if [ ! -f "$STAMP" ] || [ "$ROOT/pyproject.toml" -nt "$STAMP" ]; then
       || "$VENV/bin/pip" install -q torch==2.13.0 --index-url https://download.pytorch.org/whl/cpu
   fi
   "$VENV/bin/pip" install -q -e "$ROOT[dev]"
+  # vot-toolkit (metric cross-checks only) requires opencv-python, which would shadow the
+  # contrib cv2 we use: install it alone; its analysis code's imports are in the dev extra.
+  "$VENV/bin/pip" install -q --no-deps vot-toolkit==0.9.0
   touch "$STAMP"
 fi
 export PATH="$VENV/bin:$PATH"

@@ -507,7 +507,8 @@ def eao_score(curve: np.ndarray, low: int, high: int) -> float:
     """EAO over the sequence-length interval ``[low, high]`` (inclusive), vot ``EAOScore``:
     ``mean(curve[low : high + 1])``; lengths past the curve's end are absent, as in vot.
 
-    VOT2017/2018 use ``low=100, high=356``.
+    The vot-toolkit stacks use ``[108, 371]`` (VOT2015/2016), ``[100, 356]`` (VOT2017/2018)
+    and ``[46, 291]`` (VOT2019 short-term).
     """
     if low < 0 or high < low:
         raise ValueError(f"need 0 <= low <= high, got low={low}, high={high}")
