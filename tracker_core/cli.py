@@ -2,12 +2,20 @@
 
     timr track SOURCE [--box x,y,w,h] [--start-frame N] [--mode mt|st] [--weights FILE]
                [--seed S] [--max-frames N] --out DIR
+    timr eval --root DIR [--root DIR ...] [--trackers timr-mt,timr-st,csrt,kcf] [--seeds N]
+              [--jobs N] [--ray ADDRESS|auto] [--max-frames N] [--weights FILE]
+              [--nano-dir DIR] [--protocol otb|vot|both] --out DIR
 
 SOURCE is a sequence folder (OTB, UAV123, TC-128, VOT layouts), a video file, or ``demo``
 (the built-in synthetic sequence). ``--box`` is in 0-based pixels (top-left x, y and size,
 as drawn on the image); without it the source's ground truth on the start frame is used.
 Writes ``boxes.txt`` (OTB text format: 1-based x,y,w,h, one line per frame from the start
 frame), ``trace.jsonl`` (tracker_core.trace) and ``summary.json``.
+
+``eval`` benchmarks trackers (tracker_core.peers: timr-mt, timr-st, csrt, kcf, mil, nano)
+on every sequence under the roots (tracker_core.evaluation): per-run results in
+``DIR/results/``, ``DIR/summary.json``, ``DIR/success.png``, ``DIR/precision.png``.
+Reruns skip the runs already done.
 """
 
 from __future__ import annotations
@@ -25,6 +33,8 @@ from tqdm import tqdm
 
 from tracker_core.boxes import Box, iou_cxcywh, xywh_to_cxcywh
 from tracker_core.datasets import Sequence, SequenceError, load_sequences, write_otb_boxes
+from tracker_core.evaluation import PROTOCOLS, EvalConfig, format_table, run_evaluation
+from tracker_core.peers import PEERS
 from tracker_core.runner import boxes_xywh, create_tracker, trace_header, track_sequence
 from tracker_core.synthetic import SyntheticConfig, make_sequence
 from tracker_core.trace import FrameTrace, TraceWriter
@@ -137,6 +147,81 @@ def cmd_track(args: argparse.Namespace) -> int:
     return 0
 
 
+def parse_trackers(text: str) -> tuple[str, ...]:
+    names = tuple(n.strip() for n in text.split(",") if n.strip())
+    unknown = [n for n in names if n not in PEERS]
+    if unknown or not names:
+        raise argparse.ArgumentTypeError(
+            f"unknown tracker(s) {', '.join(unknown) or '(none given)'}; "
+            f"known trackers: {', '.join(PEERS)}"
+        )
+    return names
+
+
+def cmd_eval(args: argparse.Namespace) -> int:
+    try:
+        config = EvalConfig(
+            roots=tuple(args.root),
+            trackers=args.trackers,
+            out=args.out,
+            seeds=args.seeds,
+            protocol=args.protocol,
+            max_frames=args.max_frames,
+            weights=args.weights,
+            nano_dir=args.nano_dir,
+            jobs=args.jobs,
+            ray_address=args.ray,
+            progress=not args.quiet,
+        )
+        result = run_evaluation(config)
+    except (SequenceError, ValueError, RuntimeError) as exc:
+        raise SystemExit(f"timr eval: {exc}") from None
+    print(format_table(result.summary))
+    print(
+        f"{result.computed} runs done now, {result.skipped} already done; "
+        f"wrote {args.out / 'summary.json'}"
+    )
+    if result.errors:
+        for key, error in sorted(result.errors.items()):
+            print(f"failed: {key}: {error}", file=sys.stderr)
+        return 1
+    return 0
+
+
+def _add_eval(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
+    ev = sub.add_parser("eval", help="benchmark trackers on dataset roots (OTB / VOT protocols)")
+    ev.add_argument(
+        "--root",
+        type=Path,
+        action="append",
+        required=True,
+        help="dataset root (OTB, UAV123, TC-128, VOT, GOT-10k, LaSOT layouts); repeatable",
+    )
+    ev.add_argument(
+        "--trackers",
+        type=parse_trackers,
+        default=("timr-mt", "timr-st", "csrt", "kcf"),
+        help=f"comma-separated, from: {', '.join(PEERS)} (default: timr-mt,timr-st,csrt,kcf)",
+    )
+    ev.add_argument("--seeds", type=int, default=1, help="seeds per stochastic tracker (TIMR, MIL)")
+    ev.add_argument("--jobs", type=int, default=1, help="local worker processes")
+    ev.add_argument(
+        "--ray",
+        default=None,
+        metavar="ADDRESS",
+        help="run on a Ray cluster: its address, 'auto' (running cluster) or 'local'",
+    )
+    ev.add_argument(
+        "--max-frames", type=int, default=None, help="frames per sequence from the start"
+    )
+    ev.add_argument("--weights", type=Path, default=None, help="TIMR checkpoint (.pt)")
+    ev.add_argument("--nano-dir", type=Path, default=None, help="NanoTrack ONNX files")
+    ev.add_argument("--protocol", choices=tuple(PROTOCOLS), default="otb")
+    ev.add_argument("--out", type=Path, required=True)
+    ev.add_argument("--quiet", action="store_true", help="no progress bar")
+    ev.set_defaults(func=cmd_eval)
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="timr", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
@@ -158,6 +243,7 @@ def build_parser() -> argparse.ArgumentParser:
     track.add_argument("--out", type=Path, required=True)
     track.add_argument("--quiet", action="store_true", help="no progress bar")
     track.set_defaults(func=cmd_track)
+    _add_eval(sub)
     return parser
 
 

@@ -10,7 +10,9 @@ Peers (names as :func:`make_peer` knows them):
 - ``timr-mt``, ``timr-st``: our tracker (:func:`tracker_core.runner.create_tracker`), MT or
   ST mode. Iterative, and stochastic in its seed (sampling, dropout). Every ``initialize``
   builds a fresh tracker from the same seed (the network's random backbone is cached per
-  process, so this is cheap after the first time).
+  process, so this is cheap after the first time). ``params`` (a
+  :class:`~tracker_core.params.TrackerParams`, mode replaced) runs a variant; default: the
+  thesis values.
 - ``csrt``, ``kcf``, ``mil``: OpenCV's (``opencv-contrib``) trackers. ``nano``: OpenCV's
   ``TrackerNano`` with the NanoTrack ONNX files from a ``nano_dir`` (not shipped with the
   project). CSRT, KCF and Nano are deterministic: the same frames give the same boxes, so
@@ -18,10 +20,10 @@ Peers (names as :func:`make_peer` knows them):
   generator that ``cv2.setRNGSeed`` does not reach (measured: two runs in one process, one
   thread, differ), so it counts as stochastic and is run once per seed, like TIMR, to show
   its spread. ``cv2.setRNGSeed(seed)`` is still set on every ``initialize``. OpenCV wants
-  BGR frames and an integer ``Rect``: the box's
-  corners are rounded to whole pixels and cut to the frame. When OpenCV reports the target
-  lost (``update`` returns ``ok=False``, or raises ``cv2.error`` on a degenerate box) the
-  peer keeps its last box, as TIMR does when re-detection fails.
+  BGR frames and an integer ``Rect``: the box's corners are rounded to whole pixels and
+  cut to the frame. When OpenCV reports the target lost (``update`` returns ``ok=False``,
+  or raises ``cv2.error`` on a degenerate box) the peer keeps its last box, as TIMR does
+  when re-detection fails.
 
 ``TrackResult.seconds`` is wall-clock time of the whole ``track`` call (colour conversion
 included), measured the same way for every peer.
@@ -42,6 +44,7 @@ import numpy as np
 
 from tracker_core.actions import Mode
 from tracker_core.boxes import Box
+from tracker_core.params import TrackerParams
 from tracker_core.runner import create_tracker
 from tracker_core.tracker import TIMRTracker
 
@@ -90,15 +93,23 @@ class TimrPeer:
     iterative = True
     stochastic = True
 
-    def __init__(self, mode: Mode = "mt", weights: Path | str | None = None, seed: int = 0):
+    def __init__(
+        self,
+        mode: Mode = "mt",
+        weights: Path | str | None = None,
+        seed: int = 0,
+        params: TrackerParams | None = None,
+    ) -> None:
         self.mode: Mode = mode
         self.name = f"timr-{mode}"
         self.weights = weights
         self.seed = seed
+        self.params = params
         self._tracker: TIMRTracker | None = None
 
     def initialize(self, frame: np.ndarray, box_xywh: np.ndarray) -> None:
-        self._tracker = create_tracker(self.mode, self.weights, self.seed).tracker
+        setup = create_tracker(self.mode, self.weights, self.seed, self.params)
+        self._tracker = setup.tracker
         self._tracker.initialize(frame, Box.from_xywh(*_xywh(box_xywh)))
 
     def track(self, frame: np.ndarray) -> TrackResult:
@@ -187,7 +198,7 @@ def nano_factory(nano_dir: Path) -> Callable[[], Any]:
         raise FileNotFoundError(f"nano: missing NanoTrack file(s): {', '.join(missing)}")
 
     def make() -> Any:
-        params = cv2.TrackerNano_Params()
+        params = cv2.TrackerNano_Params()  # type: ignore[attr-defined]  # not in the stubs
         params.backbone = str(backbone)
         params.neckhead = str(head)
         return cv2.TrackerNano.create(params)
@@ -236,14 +247,15 @@ def make_peer(
     seed: int = 0,
     weights: Path | None = None,
     nano_dir: Path | None = None,
+    timr_params: TrackerParams | None = None,
 ) -> SingleObjectTracker:
-    """A fresh peer by name (see :data:`PEERS`); ``weights`` is for TIMR, ``nano_dir`` for
-    ``nano``."""
+    """A fresh peer by name (see :data:`PEERS`); ``weights`` and ``timr_params`` are for
+    TIMR, ``nano_dir`` for ``nano``."""
     peer_spec(name)
     if name == "timr-mt":
-        return TimrPeer("mt", weights, seed)
+        return TimrPeer("mt", weights, seed, timr_params)
     if name == "timr-st":
-        return TimrPeer("st", weights, seed)
+        return TimrPeer("st", weights, seed, timr_params)
     if name == "csrt":
         return OpenCVPeer(name, cv2.TrackerCSRT.create, seed)
     if name == "kcf":

@@ -9,6 +9,7 @@ import numpy as np
 import pytest
 
 from tracker_core.boxes import iou_cxcywh, xywh_to_cxcywh
+from tracker_core.params import TrackerParams
 from tracker_core.peers import (
     PEERS,
     OpenCVPeer,
@@ -21,6 +22,10 @@ from tracker_core.peers import (
 from tracker_core.synthetic import SyntheticConfig, SyntheticSequence, make_sequence
 
 NANO_DIR = Path(__file__).resolve().parents[2].parent / "shared" / "peers" / "nanotrack_v2"
+# A cheaper first frame than the thesis defaults: this tests the wrapper, not TIMR.
+FAST = TrackerParams(
+    init_positives=100, init_negatives=300, init_transform_pool=243, init_iterations=15
+)
 
 
 @pytest.fixture(scope="module")
@@ -71,7 +76,7 @@ def test_deterministic_peers_repeat_exactly(name: str, clip: SyntheticSequence) 
 
 
 def test_timr_peer_reports_iterations_and_reinitialises(clip: SyntheticSequence) -> None:
-    peer = make_peer("timr-mt", seed=1)
+    peer = make_peer("timr-mt", seed=1, timr_params=FAST)
     assert peer.name == "timr-mt" and peer.iterative and peer.stochastic
     results = _run(peer, clip, 3)
     for r in results:
@@ -145,8 +150,11 @@ def test_bad_initial_box_is_an_error(clip: SyntheticSequence) -> None:
 
 
 @pytest.mark.skipif(not NANO_DIR.is_dir(), reason=f"NanoTrack files not found at {NANO_DIR}")
-def test_nano_tracks_with_a_score(clip: SyntheticSequence) -> None:
+def test_nano_tracks_with_a_score_and_repeats_exactly(clip: SyntheticSequence) -> None:
     peer: Any = make_peer("nano", seed=0, nano_dir=NANO_DIR)
+    assert not peer.stochastic
     results = _run(peer, clip, 6)
     assert all(r.confidence is not None and 0.0 <= r.confidence <= 1.0 for r in results)
-    assert _mean_iou(results, clip) > 0.3
+    assert _mean_iou(results, clip) > 0.5
+    again = _run(make_peer("nano", seed=0, nano_dir=NANO_DIR), clip, 6)
+    np.testing.assert_array_equal([r.box_xywh for r in results], [r.box_xywh for r in again])
