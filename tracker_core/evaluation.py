@@ -600,6 +600,24 @@ def _ratio(num: float, den: float) -> float | None:
     return num / den if den > 0 else None
 
 
+def _scores_entry(
+    scores: Sequence[metrics.SequenceScores | metrics.SetScores],
+    metas: Sequence[dict[str, Any]],
+    iterative: bool,
+) -> dict[str, Any]:
+    """Means (and AUC spread) over seeds, pooled speed, iterations for iterative trackers."""
+    entry: dict[str, Any] = {
+        "auc": _mean([s.auc for s in scores]),
+        "auc_std": float(np.std([s.auc for s in scores])),
+        "prec20": _mean([s.prec20 for s in scores]),
+        "norm_prec20": _mean([s.norm_prec20 for s in scores]),
+        "fps": _pooled_fps(metas),
+    }
+    if iterative:
+        entry["mean_iterations"] = _pooled_iterations(metas)
+    return entry
+
+
 def _otb_tracker(
     config: EvalConfig,
     tracker: str,
@@ -612,28 +630,11 @@ def _otb_tracker(
         metrics.score_set([runs[name][s][0] for name in runs if s in runs[name]]) for s in seeds
     ]
     metas = [meta for per in runs.values() for _, meta in per.values()]
-    entry: dict[str, Any] = {
-        "auc": _mean([p.auc for p in per_seed]),
-        "auc_std": float(np.std([p.auc for p in per_seed])),
-        "prec20": _mean([p.prec20 for p in per_seed]),
-        "norm_prec20": _mean([p.norm_prec20 for p in per_seed]),
-        "fps": _pooled_fps(metas),
-    }
-    if iterative:
-        entry["mean_iterations"] = _pooled_iterations(metas)
+    entry = _scores_entry(per_seed, metas, iterative)
     sequences: dict[str, Any] = {}
     for name, by_seed in runs.items():
         scores = [by_seed[s][0] for s in sorted(by_seed)]
-        seq_metas = [by_seed[s][1] for s in sorted(by_seed)]
-        seq_entry: dict[str, Any] = {
-            "auc": _mean([s.auc for s in scores]),
-            "auc_std": float(np.std([s.auc for s in scores])),
-            "prec20": _mean([s.prec20 for s in scores]),
-            "norm_prec20": _mean([s.norm_prec20 for s in scores]),
-            "fps": _pooled_fps(seq_metas),
-        }
-        if iterative:
-            seq_entry["mean_iterations"] = _pooled_iterations(seq_metas)
+        seq_entry = _scores_entry(scores, [by_seed[s][1] for s in sorted(by_seed)], iterative)
         seq_entry["seeds"] = [
             _seed_entry(seed, *by_seed[seed], iterative) for seed in sorted(by_seed)
         ]
