@@ -1,4 +1,6 @@
-# TIMR Studio: CPU image. Build: docker build -t timr . ; run: docker run --rm timr
+# TIMR Studio: CPU image. Build: docker build -t timr .
+# Run: docker run --rm -p 8000:8000 -e TIMR_TOKEN=change-me -v timr-data:/data timr
+# (inside the container the server binds 0.0.0.0, which requires the API token)
 FROM python:3.11-slim
 WORKDIR /opt/timr
 RUN apt-get update && apt-get install -y --no-install-recommends libgl1 libglib2.0-0 \
@@ -9,5 +11,7 @@ COPY app ./app
 COPY static ./static
 RUN pip install --no-cache-dir torch==2.13.0 --index-url https://download.pytorch.org/whl/cpu \
     && pip install --no-cache-dir .
+ENV TIMR_DATA_DIR=/data
+EXPOSE 8000
 ENTRYPOINT ["timr"]
-CMD ["track", "demo", "--out", "/tmp/demo"]
+CMD ["serve", "--host", "0.0.0.0", "--port", "8000"]

@@ -222,11 +222,20 @@ def _add_eval(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     ev.set_defaults(func=cmd_eval)
 
 
+def serve(argv: Seq[str]) -> int:
+    """`timr serve ...`: the web layer lives in `app`, imported only here."""
+    from app.server import main as serve_main
+
+    return serve_main(argv)
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="timr", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
     )
     sub = parser.add_subparsers(dest="command", required=True)
+    # Listed for --help only: main() hands `serve` and its arguments to the app.
+    sub.add_parser("serve", help="the web app (see `timr serve --help`)", add_help=False)
     track = sub.add_parser("track", help="track one target through a video or sequence")
     track.add_argument("source", help="sequence folder, video file, or 'demo'")
     track.add_argument(
@@ -248,6 +257,9 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: Seq[str] | None = None) -> int:
+    argv = list(sys.argv[1:] if argv is None else argv)
+    if argv[:1] == ["serve"]:
+        return serve(argv[1:])
     logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
     args = build_parser().parse_args(argv)
     start = time.perf_counter()

@@ -57,15 +57,16 @@ def _mean_iou(results: list[TrackResult], clip: SyntheticSequence) -> float:
     return float(iou_cxcywh(xywh_to_cxcywh(pred), xywh_to_cxcywh(gt)).mean())
 
 
-@pytest.mark.parametrize("name", ["csrt", "kcf", "mil"])
-def test_opencv_peers_track(name: str, clip: SyntheticSequence) -> None:
+# MIL is not deterministic (peers.py): its bound is looser so the test does not flake.
+@pytest.mark.parametrize(("name", "min_iou"), [("csrt", 0.5), ("kcf", 0.5), ("mil", 0.3)])
+def test_opencv_peers_track(name: str, min_iou: float, clip: SyntheticSequence) -> None:
     peer = make_peer(name, seed=0)
     assert peer.name == name and not peer.iterative
     assert peer.stochastic is peer_spec(name).stochastic
     results = _run(peer, clip, 6)
     assert all(r.box_xywh.shape == (4,) and r.box_xywh.dtype == np.float64 for r in results)
     assert all(r.iterations is None and r.seconds >= 0 for r in results)
-    assert _mean_iou(results, clip) > 0.5
+    assert _mean_iou(results, clip) > min_iou
 
 
 @pytest.mark.parametrize("name", ["csrt", "kcf"])

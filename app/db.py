@@ -1,0 +1,301 @@
+"""The library's state in SQLite: videos, runs, user keyframes (annotations).
+
+One connection in WAL mode, shared by the server's threads behind a lock: requests and the
+tracker workers write a few small rows per second at most, so a pool would buy nothing.
+Files (videos, traces) live beside the database under the data dir (:mod:`app.storage`).
+"""
+
+from __future__ import annotations
+
+import json
+import sqlite3
+import threading
+import time
+from collections.abc import Iterator
+from contextlib import contextmanager
+from dataclasses import dataclass, fields
+from pathlib import Path
+from typing import Any, Literal
+
+RunStatus = Literal["queued", "running", "done", "failed", "cancelled", "interrupted"]
+ACTIVE: tuple[RunStatus, ...] = ("queued", "running")
+#: What a run that stopped early can be resumed from.
+RESUMABLE: tuple[RunStatus, ...] = ("interrupted", "cancelled")
+
+SCHEMA_VERSION = 1
+_SCHEMA = """
+CREATE TABLE IF NOT EXISTS meta (key TEXT PRIMARY KEY, value TEXT NOT NULL);
+CREATE TABLE IF NOT EXISTS videos (
+    id TEXT PRIMARY KEY,
+    name TEXT NOT NULL,
+    kind TEXT NOT NULL CHECK (kind IN ('video', 'images')),
+    filename TEXT NOT NULL,
+    frames INTEGER NOT NULL,
+    fps REAL,
+    width INTEGER NOT NULL,
+    height INTEGER NOT NULL,
+    rotation INTEGER NOT NULL DEFAULT 0,
+    size_bytes INTEGER NOT NULL,
+    init_box TEXT,
+    created_at REAL NOT NULL
+);
+CREATE TABLE IF NOT EXISTS runs (
+    id TEXT PRIMARY KEY,
+    video_id TEXT NOT NULL REFERENCES videos(id) ON DELETE CASCADE,
+    status TEXT NOT NULL,
+    mode TEXT NOT NULL,
+    seed INTEGER NOT NULL,
+    weights TEXT NOT NULL,
+    start_frame INTEGER NOT NULL,
+    box TEXT NOT NULL,
+    frames_total INTEGER NOT NULL,
+    frames_done INTEGER NOT NULL DEFAULT 0,
+    last_frame INTEGER,
+    fps REAL,
+    error TEXT,
+    parent_id TEXT,
+    resumed_at TEXT NOT NULL DEFAULT '[]',
+    created_at REAL NOT NULL,
+    started_at REAL,
+    finished_at REAL
+);
+CREATE INDEX IF NOT EXISTS runs_by_video ON runs (video_id, created_at);
+CREATE TABLE IF NOT EXISTS annotations (
+    video_id TEXT NOT NULL REFERENCES videos(id) ON DELETE CASCADE,
+    frame INTEGER NOT NULL,
+    x REAL NOT NULL, y REAL NOT NULL, w REAL NOT NULL, h REAL NOT NULL,
+    created_at REAL NOT NULL,
+    PRIMARY KEY (video_id, frame)
+);
+"""
+
+
+@dataclass(frozen=True, slots=True)
+class VideoRecord:
+    id: str
+    name: str
+    kind: Literal["video", "images"]
+    filename: str  # relative to the video's folder; server-chosen
+    frames: int
+    fps: float | None
+    width: int  # as displayed (rotation applied)
+    height: int
+    rotation: int
+    size_bytes: int
+    init_box: tuple[float, float, float, float] | None  # a suggested first box (the demo's)
+    created_at: float
+
+
+@dataclass(frozen=True, slots=True)
+class RunRecord:
+    id: str
+    video_id: str
+    status: RunStatus
+    mode: Literal["mt", "st"]
+    seed: int
+    weights: str
+    start_frame: int
+    box: tuple[float, float, float, float]  # xywh on start_frame, 0-based pixels
+    frames_total: int  # frames this run will track, the start frame included
+    frames_done: int
+    last_frame: int | None
+    fps: float | None
+    error: str | None
+    parent_id: str | None  # the run a correction (or re-run) was made from
+    resumed_at: tuple[int, ...]  # frames where a resume re-initialised the tracker
+    created_at: float
+    started_at: float | None
+    finished_at: float | None
+
+    @property
+    def end_frame(self) -> int:
+        """One past the last frame this run covers when complete."""
+        return self.start_frame + self.frames_total
+
+
+@dataclass(frozen=True, slots=True)
+class AnnotationRecord:
+    video_id: str
+    frame: int
+    box: tuple[float, float, float, float]  # xywh, 0-based pixels
+    created_at: float
+
+
+def _video(row: sqlite3.Row) -> VideoRecord:
+    d = dict(row)
+    d["init_box"] = tuple(json.loads(d["init_box"])) if d["init_box"] else None
+    return VideoRecord(**d)
+
+
+def _run(row: sqlite3.Row) -> RunRecord:
+    d = dict(row)
+    d["box"] = tuple(json.loads(d["box"]))
+    d["resumed_at"] = tuple(json.loads(d["resumed_at"]))
+    return RunRecord(**d)
+
+
+def _annotation(row: sqlite3.Row) -> AnnotationRecord:
+    return AnnotationRecord(
+        row["video_id"], row["frame"], (row["x"], row["y"], row["w"], row["h"]), row["created_at"]
+    )
+
+
+_RUN_COLUMNS = {f.name for f in fields(RunRecord)}
+
+
+class Store:
+    """Thread-safe access to the database; every method is one short transaction."""
+
+    def __init__(self, path: Path) -> None:
+        self.path = path
+        self._lock = threading.RLock()
+        self._conn = sqlite3.connect(path, check_same_thread=False, isolation_level=None)
+        self._conn.row_factory = sqlite3.Row
+        self._conn.execute("PRAGMA journal_mode=WAL")
+        self._conn.execute("PRAGMA synchronous=NORMAL")
+        self._conn.execute("PRAGMA foreign_keys=ON")
+        self._conn.execute("PRAGMA busy_timeout=5000")
+        with self._lock:
+            self._conn.executescript(_SCHEMA)  # idempotent; commits on its own
+            self._conn.execute(f"PRAGMA user_version={SCHEMA_VERSION}")
+
+    def close(self) -> None:
+        with self._lock:
+            self._conn.close()
+
+    @contextmanager
+    def _tx(self) -> Iterator[sqlite3.Connection]:
+        with self._lock:
+            self._conn.execute("BEGIN IMMEDIATE")
+            try:
+                yield self._conn
+            except BaseException:
+                self._conn.execute("ROLLBACK")
+                raise
+            self._conn.execute("COMMIT")
+
+    def _query(self, sql: str, args: tuple[Any, ...] = ()) -> list[sqlite3.Row]:
+        with self._lock:
+            return list(self._conn.execute(sql, args))
+
+    # ---------------------------------------------------------------- meta
+    def get_meta(self, key: str) -> str | None:
+        rows = self._query("SELECT value FROM meta WHERE key = ?", (key,))
+        return rows[0]["value"] if rows else None
+
+    def set_meta(self, key: str, value: str) -> None:
+        with self._tx() as c:
+            c.execute("INSERT OR REPLACE INTO meta (key, value) VALUES (?, ?)", (key, value))
+
+    # ---------------------------------------------------------------- videos
+    def add_video(self, video: VideoRecord) -> None:
+        d = {f.name: getattr(video, f.name) for f in fields(VideoRecord)}
+        d["init_box"] = json.dumps(list(video.init_box)) if video.init_box else None
+        cols = ", ".join(d)
+        marks = ", ".join("?" for _ in d)
+        with self._tx() as c:
+            c.execute(f"INSERT INTO videos ({cols}) VALUES ({marks})", tuple(d.values()))
+
+    def get_video(self, video_id: str) -> VideoRecord | None:
+        rows = self._query("SELECT * FROM videos WHERE id = ?", (video_id,))
+        return _video(rows[0]) if rows else None
+
+    def list_videos(self) -> list[VideoRecord]:
+        return [_video(r) for r in self._query("SELECT * FROM videos ORDER BY created_at, id")]
+
+    def count_videos(self) -> int:
+        return int(self._query("SELECT COUNT(*) AS n FROM videos")[0]["n"])
+
+    def delete_video(self, video_id: str) -> list[str]:
+        """Delete a video with its runs and annotations; returns the ids of the runs."""
+        with self._tx() as c:
+            found = c.execute("SELECT id FROM runs WHERE video_id = ?", (video_id,))
+            runs = [r["id"] for r in found]
+            c.execute("DELETE FROM videos WHERE id = ?", (video_id,))
+        return runs
+
+    # ---------------------------------------------------------------- runs
+    def add_run(self, run: RunRecord) -> None:
+        d = {f.name: getattr(run, f.name) for f in fields(RunRecord)}
+        d["box"] = json.dumps(list(run.box))
+        d["resumed_at"] = json.dumps(list(run.resumed_at))
+        cols = ", ".join(d)
+        marks = ", ".join("?" for _ in d)
+        with self._tx() as c:
+            c.execute(f"INSERT INTO runs ({cols}) VALUES ({marks})", tuple(d.values()))
+
+    def get_run(self, run_id: str) -> RunRecord | None:
+        rows = self._query("SELECT * FROM runs WHERE id = ?", (run_id,))
+        return _run(rows[0]) if rows else None
+
+    def list_runs(
+        self, video_id: str | None = None, status: str | None = None, limit: int = 1000
+    ) -> list[RunRecord]:
+        """Newest first."""
+        where, args = [], []
+        if video_id is not None:
+            where.append("video_id = ?")
+            args.append(video_id)
+        if status is not None:
+            where.append("status = ?")
+            args.append(status)
+        sql = "SELECT * FROM runs"
+        if where:
+            sql += " WHERE " + " AND ".join(where)
+        sql += " ORDER BY created_at DESC, rowid DESC LIMIT ?"
+        return [_run(r) for r in self._query(sql, (*args, limit))]
+
+    def delete_run(self, run_id: str) -> bool:
+        with self._tx() as c:
+            cur = c.execute("DELETE FROM runs WHERE id = ?", (run_id,))
+        return cur.rowcount > 0
+
+    def count_runs(self, status: str) -> int:
+        rows = self._query("SELECT COUNT(*) AS n FROM runs WHERE status = ?", (status,))
+        return int(rows[0]["n"])
+
+    def update_run(self, run_id: str, **changes: Any) -> RunRecord | None:
+        """Set columns of a run; returns it updated (None when it is gone)."""
+        unknown = set(changes) - _RUN_COLUMNS
+        if unknown:
+            raise KeyError(f"unknown run columns {sorted(unknown)}")
+        if "box" in changes:
+            changes["box"] = json.dumps(list(changes["box"]))
+        if "resumed_at" in changes:
+            changes["resumed_at"] = json.dumps(list(changes["resumed_at"]))
+        sets = ", ".join(f"{k} = ?" for k in changes)
+        with self._tx() as c:
+            c.execute(f"UPDATE runs SET {sets} WHERE id = ?", (*changes.values(), run_id))
+            rows = list(c.execute("SELECT * FROM runs WHERE id = ?", (run_id,)))
+        return _run(rows[0]) if rows else None
+
+    def mark_interrupted(self) -> list[str]:
+        """Runs a dead server left queued or running become ``interrupted``; their ids."""
+        with self._tx() as c:
+            ids = [r["id"] for r in c.execute("SELECT id FROM runs WHERE status IN (?, ?)", ACTIVE)]
+            c.execute(
+                "UPDATE runs SET status = 'interrupted', finished_at = ? WHERE status IN (?, ?)",
+                (time.time(), *ACTIVE),
+            )
+        return ids
+
+    # ---------------------------------------------------------------- annotations
+    def put_annotation(self, ann: AnnotationRecord) -> None:
+        with self._tx() as c:
+            c.execute(
+                "INSERT OR REPLACE INTO annotations (video_id, frame, x, y, w, h, created_at) "
+                "VALUES (?, ?, ?, ?, ?, ?, ?)",
+                (ann.video_id, ann.frame, *ann.box, ann.created_at),
+            )
+
+    def list_annotations(self, video_id: str) -> list[AnnotationRecord]:
+        sql = "SELECT * FROM annotations WHERE video_id = ? ORDER BY frame"
+        rows = self._query(sql, (video_id,))
+        return [_annotation(r) for r in rows]
+
+    def delete_annotation(self, video_id: str, frame: int) -> bool:
+        with self._tx() as c:
+            cur = c.execute(
+                "DELETE FROM annotations WHERE video_id = ? AND frame = ?", (video_id, frame)
+            )
+        return cur.rowcount > 0

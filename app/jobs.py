@@ -1,0 +1,248 @@
+"""Tracking runs as background jobs: a queue, a fixed number of worker threads, cooperative
+cancellation between frames, progress in the database, events to :class:`EventHub`.
+
+The tracker is CPU-bound torch code: threads (not processes) are enough, since torch
+releases the GIL inside its kernels, and they share the decoded model. ``concurrency``
+workers take runs off one FIFO queue.
+
+**Resume.** A run that stopped early (``interrupted`` by a server stop or crash, or
+``cancelled``) can be resumed under the same id. Its trace is rewritten with the frames
+before the last traced frame ``k``, and tracking continues from ``k``: the tracker is
+re-initialised on frame ``k`` with the box it had there (a fresh tracker: the online
+memories and adapted weights of the first attempt are gone), so frame ``k`` appears in the
+trace as an initialisation (an ``update`` with reason ``first_frame``), and ``k`` is
+recorded in the run's ``resumed_at``. A run stopped before its first frame was traced starts
+over. A *re-run* is a new run with the same inputs.
+"""
+
+from __future__ import annotations
+
+import logging
+import os
+import queue
+import threading
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Literal
+
+import numpy as np
+
+from app.db import RunRecord, Store, VideoRecord
+from app.events import EventHub, frame_events, terminal_event
+from app.media import open_sequence
+from app.settings import Settings
+from app.storage import DataDir
+from app.tracks import read_run_trace
+from tracker_core.boxes import Box
+from tracker_core.datasets import Sequence, write_otb_boxes
+from tracker_core.runner import create_tracker, trace_header, track_sequence
+from tracker_core.trace import FrameTrace, TraceHeader, TraceWriter
+from tracker_core.tracker import TIMRTracker
+
+log = logging.getLogger(__name__)
+
+StopReason = Literal["cancel", "shutdown", "deleted"]
+
+
+@dataclass
+class _Job:
+    run_id: str
+    resume_from: int | None = None  # the frame a resume re-initialises on
+    stop: threading.Event = field(default_factory=threading.Event)
+    reason: StopReason = "cancel"
+    started: bool = False
+
+
+class RunManager:
+    def __init__(self, store: Store, data: DataDir, hub: EventHub, settings: Settings) -> None:
+        self._store = store
+        self._data = data
+        self._hub = hub
+        self._settings = settings
+        self._queue: queue.Queue[_Job | None] = queue.Queue()
+        self._jobs: dict[str, _Job] = {}
+        self._lock = threading.Lock()
+        self._threads: list[threading.Thread] = []
+
+    # ------------------------------------------------------------------ control
+    def start(self) -> None:
+        self._threads = []
+        for i in range(self._settings.concurrency):
+            t = threading.Thread(target=self._work, name=f"timr-run-{i}", daemon=True)
+            t.start()
+            self._threads.append(t)
+
+    def submit(self, run_id: str, resume_from: int | None = None) -> None:
+        """Queue a run whose row says ``queued`` (call on the event loop after hub.open)."""
+        job = _Job(run_id, resume_from)
+        with self._lock:
+            self._jobs[run_id] = job
+        self._queue.put(job)
+
+    def active(self, run_id: str) -> bool:
+        with self._lock:
+            return run_id in self._jobs
+
+    def request_stop(self, run_id: str, reason: StopReason = "cancel") -> RunRecord | None:
+        """Ask a queued or running run to stop; a queued one stops at once.
+
+        Returns the run as it now stands (still ``running`` until the worker notices,
+        between frames), or None when it is not active.
+        """
+        with self._lock:
+            job = self._jobs.get(run_id)
+            if job is None:
+                return None
+            job.reason = reason
+            job.stop.set()
+            started = job.started
+            if not started:
+                del self._jobs[run_id]
+        if not started and reason != "deleted":
+            return self._finish(run_id, "cancelled" if reason == "cancel" else "interrupted")
+        return self._store.get_run(run_id)
+
+    def stop(self) -> bool:
+        """Server shutdown: running runs end ``interrupted`` at their next frame boundary;
+        waits up to ``shutdown_grace_seconds`` for them. False if some are still busy (the
+        next start-up marks them interrupted)."""
+        with self._lock:
+            jobs = list(self._jobs.values())
+        for job in jobs:
+            self.request_stop(job.run_id, "shutdown")
+        for _ in self._threads:
+            self._queue.put(None)
+        deadline = time.monotonic() + self._settings.shutdown_grace_seconds
+        for t in self._threads:
+            t.join(max(0.0, deadline - time.monotonic()))
+        alive = [t.name for t in self._threads if t.is_alive()]
+        if alive:
+            log.warning("runs still busy at shutdown (%s): they will read 'interrupted'", alive)
+        return not alive
+
+    # ------------------------------------------------------------------ workers
+    def _work(self) -> None:
+        while True:
+            job = self._queue.get()
+            if job is None:
+                return
+            with self._lock:
+                if job.stop.is_set() or self._jobs.get(job.run_id) is not job:
+                    continue  # cancelled while queued: already finished by request_stop
+                job.started = True
+            try:
+                self._execute(job)
+            except Exception:  # never let a worker die
+                log.exception("run %s crashed", job.run_id)
+                self._finish(job.run_id, "failed", "internal error (see the server log)")
+            finally:
+                with self._lock:
+                    self._jobs.pop(job.run_id, None)
+
+    def _finish(self, run_id: str, status: str, error: str | None = None) -> RunRecord | None:
+        run = self._store.update_run(run_id, status=status, error=error, finished_at=time.time())
+        if run is not None:
+            end = terminal_event(run)
+            if end is not None:
+                self._hub.publish(run_id, [end])
+        return run
+
+    def _execute(self, job: _Job) -> None:
+        run = self._store.get_run(job.run_id)
+        video = None if run is None else self._store.get_video(run.video_id)
+        if run is None or video is None:
+            return
+        run = self._store.update_run(run.id, status="running", started_at=time.time(), error=None)
+        assert run is not None
+        try:
+            status, error = self._track(run, job, video)
+        except Exception as exc:
+            log.exception("run %s failed", run.id)
+            # Messages from the core name files: keep the data dir's location private.
+            message = str(exc).replace(str(self._data.root), "DATA")
+            status, error = "failed", f"{type(exc).__name__}: {message}"
+        if job.reason == "deleted" and job.stop.is_set():
+            self._data.remove_run(run.id)
+            return
+        self._finish(run.id, status, error)
+
+    def _track(self, run: RunRecord, job: _Job, video: VideoRecord) -> tuple[str, str | None]:
+        """Track the run's frames; (final status, error)."""
+        weights = None
+        if run.weights != "default":
+            weights = self._data.weights_path(run.weights)
+            if weights is None:
+                return "failed", f"weights {run.weights!r} are no longer in the weights folder"
+        sequence = open_sequence(self._data, video)
+        try:
+            setup = create_tracker(run.mode, weights, run.seed, self._settings.tracker_params)
+            trace = self._data.trace_path(run.id)
+            boxes: list[tuple[float, float, float, float]] = []
+            start, box = run.start_frame, Box.from_xywh(*run.box)
+            writer: TraceWriter | None = None
+            if job.resume_from is not None:
+                header, frames = read_run_trace(trace)
+                last = [f for f in frames if f.index == job.resume_from]
+                if header is not None and last:
+                    start, box = job.resume_from, Box.from_array(last[0].box)
+                    writer = _rewrite(trace, header, [f for f in frames if f.index < start])
+                    boxes = [f.box_xywh() for f in frames if f.index < start]
+            if writer is None:
+                header = trace_header(setup, source=f"video:{video.id}", start_frame=start)
+                writer = TraceWriter(trace, header)
+            completed = self._loop(run, job, setup.tracker, sequence, box, start, writer, boxes)
+        finally:
+            close = getattr(sequence.source, "close", None)
+            if close is not None:
+                close()
+        if job.reason == "deleted" and job.stop.is_set():
+            return "cancelled", None
+        write_otb_boxes(self._data.boxes_path(run.id), np.array(boxes, dtype=np.float64))
+        if completed:
+            return "done", None
+        return ("cancelled" if job.reason == "cancel" else "interrupted"), None
+
+    def _loop(
+        self,
+        run: RunRecord,
+        job: _Job,
+        tracker: TIMRTracker,
+        sequence: Sequence,
+        box: Box,
+        start: int,
+        writer: TraceWriter,
+        boxes: list[tuple[float, float, float, float]],
+    ) -> bool:
+        """The per-frame loop; True when every frame was tracked."""
+        end = run.end_frame
+        t_tracking: float | None = None
+        tracked = 0
+        with writer:
+            for ft in track_sequence(tracker, sequence, box, start, end - start):
+                writer.write(ft)
+                boxes.append(ft.box_xywh())
+                now = time.perf_counter()
+                if t_tracking is None:
+                    t_tracking = now  # the initialisation frame is training, not tracking
+                else:
+                    tracked += 1
+                fps = tracked / (now - t_tracking) if tracked and now > t_tracking else None
+                self._store.update_run(
+                    run.id, frames_done=ft.index - run.start_frame + 1, last_frame=ft.index, fps=fps
+                )
+                self._hub.publish(run.id, frame_events(ft, run))
+                if job.stop.is_set():
+                    return ft.index + 1 >= end
+        return True
+
+
+def _rewrite(path: Path, header: TraceHeader, frames: list[FrameTrace]) -> TraceWriter:
+    """A writer on a fresh copy of ``path`` holding ``frames``, swapped in atomically; it
+    goes on appending to ``path`` (same open file, now under the final name)."""
+    tmp = path.with_suffix(".resume.tmp")
+    writer = TraceWriter(tmp, header)
+    for f in frames:
+        writer.write(f)
+    os.replace(tmp, path)
+    return writer

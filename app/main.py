@@ -1,0 +1,161 @@
+"""``create_app(settings)``: the FastAPI application.
+
+Start-up (the lifespan): runs a dead server left ``queued``/``running`` become
+``interrupted``; files no database row owns are removed; on the very first start an empty
+library gets a synthetic demo video; the tracker workers start. Shutdown stops running runs
+at their next frame boundary (they read ``interrupted`` and can be resumed).
+"""
+
+from __future__ import annotations
+
+import asyncio
+import logging
+import time
+from collections.abc import AsyncIterator
+from contextlib import asynccontextmanager
+
+import torch
+from fastapi import FastAPI
+from fastapi.concurrency import run_in_threadpool
+from fastapi.responses import FileResponse, JSONResponse, Response
+from fastapi.staticfiles import StaticFiles
+
+from app import __version__
+from app.db import Store, VideoRecord
+from app.deps import Services
+from app.errors import install_handlers
+from app.events import EventHub
+from app.jobs import RunManager
+from app.media import FrameServer, open_video_checked
+from app.routers import health, runs, videos
+from app.security import GuardMiddleware
+from app.settings import Settings, get_settings
+from app.storage import DataDir, new_id
+from tracker_core.synthetic import SyntheticConfig, make_sequence, write_video
+
+log = logging.getLogger(__name__)
+
+DEMO_NAME = "demo (synthetic)"
+
+
+def seed_demo(services: Services) -> VideoRecord | None:
+    """Once per data dir: a rendered demo video with its first ground-truth box suggested,
+    so a new user can start a run at once. Deleting it does not bring it back."""
+    store, settings = services.store, services.settings
+    if not settings.seed_demo or store.get_meta("demo_seeded") is not None:
+        return None
+    if store.count_videos() > 0:
+        store.set_meta("demo_seeded", "library was not empty")
+        return None
+    width, height = settings.demo_size
+    side = min(width, height)
+    config = SyntheticConfig(
+        width=width,
+        height=height,
+        n_frames=settings.demo_frames,
+        target_size=(0.1 * side, 0.25 * side),
+    )
+    synthetic = make_sequence(config)
+    video_id = new_id()
+    folder = services.data.video_dir(video_id)
+    folder.mkdir(parents=True)
+    path = folder / "source.mp4"
+    write_video(synthetic.frames, path, fps=30.0)
+    seq = open_video_checked(path, settings)
+    record = VideoRecord(
+        id=video_id,
+        name=DEMO_NAME,
+        kind="video",
+        filename=path.name,
+        frames=len(seq),
+        fps=getattr(seq.source, "fps", None),
+        width=seq.width,
+        height=seq.height,
+        rotation=0,
+        size_bytes=path.stat().st_size,
+        init_box=tuple(float(v) for v in synthetic.groundtruth[0]),  # type: ignore[arg-type]
+        created_at=time.time(),
+    )
+    store.add_video(record)
+    store.set_meta("demo_seeded", video_id)
+    services.frames.adopt(video_id, seq)
+    log.info("seeded the library with %s (%s)", DEMO_NAME, video_id)
+    return record
+
+
+def _recover(services: Services) -> None:
+    interrupted = services.store.mark_interrupted()
+    if interrupted:
+        log.warning("%d run(s) were cut off by a server stop: interrupted", len(interrupted))
+    services.data.clean(
+        {v.id for v in services.store.list_videos()},
+        {r.id for r in services.store.list_runs(limit=10**9)},
+    )
+    seed_demo(services)
+
+
+@asynccontextmanager
+async def _lifespan(app: FastAPI) -> AsyncIterator[None]:
+    services: Services = app.state.services
+    settings = services.settings
+    services.hub.bind(asyncio.get_running_loop())
+    threads_before = torch.get_num_threads()
+    if settings.torch_threads:
+        torch.set_num_threads(settings.torch_threads)
+    await run_in_threadpool(_recover, services)
+    services.runs.start()
+    try:
+        yield
+    finally:
+        services.hub.end_streams()
+        # The store stays open: a restarted lifespan (or a late worker) still uses it.
+        await run_in_threadpool(services.runs.stop)
+        services.frames.close()
+        torch.set_num_threads(threads_before)
+
+
+def create_app(settings: Settings | None = None) -> FastAPI:
+    """The app over ``settings`` (default: :func:`get_settings`, from the environment)."""
+    settings = settings or get_settings()
+    data = DataDir(settings.data_dir)
+    data.create()
+    store = Store(data.database)
+    hub = EventHub()
+    services = Services(
+        settings=settings,
+        data=data,
+        store=store,
+        frames=FrameServer(data, settings),
+        hub=hub,
+        runs=RunManager(store, data, hub, settings),
+    )
+    app = FastAPI(
+        title="TIMR Studio",
+        version=__version__,
+        summary="Upload videos, run the TIMR tracker, watch it live, correct and export.",
+        lifespan=_lifespan,
+    )
+    app.state.services = services
+    # Routes read settings through Depends(get_settings): bind this app's own.
+    app.dependency_overrides[get_settings] = lambda: settings
+    install_handlers(app)
+    app.add_middleware(GuardMiddleware, settings=settings)
+    app.include_router(health.router)
+    app.include_router(videos.router)
+    app.include_router(runs.router)
+    _mount_static(app, settings)
+    return app
+
+
+def _mount_static(app: FastAPI, settings: Settings) -> None:
+    static = settings.static_dir
+    index = static / "index.html"
+
+    @app.get("/", include_in_schema=False, response_model=None)
+    def landing() -> Response:
+        if not index.is_file():
+            return JSONResponse({"detail": "the landing page is not installed"}, 404)
+        return FileResponse(index, media_type="text/html")
+
+    if static.is_dir():
+        app.mount("/static", StaticFiles(directory=static), name="static")

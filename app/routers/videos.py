@@ -1,0 +1,213 @@
+"""``/api/videos``: the library (upload, list, get, delete), frames, keyframes, tracks."""
+
+from __future__ import annotations
+
+import time
+from typing import Annotated, Any
+
+from fastapi import APIRouter, Path, Query, Request, Response
+from fastapi.concurrency import run_in_threadpool
+
+from app.db import AnnotationRecord, VideoRecord
+from app.deps import ServicesDep
+from app.errors import ApiError, not_found
+from app.media import display_name, receive_upload, validate_upload
+from app.schemas import AnnotationIn, AnnotationOut, TrackOut, VideoOut
+from app.settings import SettingsDep
+from app.storage import ID_PATTERN, new_id
+from app.tracks import MEDIA_TYPES, SUFFIXES, TrackFormat, export, merge_track
+from app.validation import check_box, check_frame, require_video
+
+router = APIRouter(prefix="/api/videos", tags=["videos"])
+
+VideoId = Annotated[str, Path(pattern=ID_PATTERN, description="a video id")]
+_UPLOAD_BODY = {
+    "requestBody": {
+        "required": True,
+        "content": {
+            "multipart/form-data": {
+                "schema": {
+                    "type": "object",
+                    "required": ["file"],
+                    "properties": {
+                        "file": {
+                            "type": "string",
+                            "format": "binary",
+                            "description": "a video (any format PyAV decodes) or a zip of "
+                            "images (frames in natural name order)",
+                        },
+                        "name": {"type": "string", "maxLength": 120},
+                    },
+                }
+            }
+        },
+    }
+}
+_ERRORS: dict[int | str, dict[str, Any]] = {
+    404: {"description": "no such video"},
+    422: {"description": "invalid input"},
+}
+
+
+@router.post(
+    "",
+    status_code=201,
+    response_model=VideoOut,
+    openapi_extra=_UPLOAD_BODY,
+    responses={
+        413: {"description": "over the size, count or pixel limits"},
+        415: {"description": "not multipart/form-data"},
+        422: {"description": "not a decodable video or a valid zip of images"},
+        429: {"description": "too many uploads at once"},
+    },
+)
+async def upload_video(
+    services: ServicesDep,
+    request: Request,
+    settings: SettingsDep,
+) -> VideoOut:
+    """Upload a video file or a zip of images (streamed to disk, then validated)."""
+    if services.store.count_videos() >= settings.max_videos:
+        raise ApiError(409, f"the library is full ({settings.max_videos} videos): delete some")
+    services.begin_upload()
+    try:
+        video_id = new_id()
+        dest = services.data.upload_path(video_id)
+        upload = await receive_upload(request, dest, settings.max_upload_bytes)
+        folder = services.data.video_dir(video_id)
+        media = await run_in_threadpool(validate_upload, upload, folder, settings)
+    finally:
+        services.end_upload()
+    seq = media.sequence
+    record = VideoRecord(
+        id=video_id,
+        name=display_name(upload.name or upload.filename, video_id),
+        kind=media.kind,
+        filename=media.filename,
+        frames=len(seq),
+        fps=media.fps,
+        width=seq.width,
+        height=seq.height,
+        rotation=media.rotation,
+        size_bytes=media.size_bytes,
+        init_box=None,
+        created_at=time.time(),
+    )
+    services.store.add_video(record)
+    services.frames.adopt(video_id, seq)
+    return VideoOut.from_record(record)
+
+
+@router.get("", response_model=list[VideoOut])
+def list_videos(services: ServicesDep) -> list[VideoOut]:
+    return [VideoOut.from_record(v) for v in services.store.list_videos()]
+
+
+@router.get("/{video_id}", response_model=VideoOut, responses=_ERRORS)
+def get_video(video_id: VideoId, services: ServicesDep) -> VideoOut:
+    return VideoOut.from_record(require_video(services, video_id))
+
+
+@router.delete("/{video_id}", status_code=204, responses=_ERRORS)
+def delete_video(video_id: VideoId, services: ServicesDep) -> Response:
+    """Delete a video, its files, its annotations and its runs (running ones are stopped)."""
+    require_video(services, video_id)
+    runs = services.store.list_runs(video_id=video_id, limit=1_000_000)
+    for run in runs:
+        services.runs.request_stop(run.id, "deleted")
+        services.hub.retire(run.id)
+    services.store.delete_video(video_id)
+    services.frames.forget(video_id)
+    services.data.remove_video(video_id)
+    for run in runs:
+        services.data.remove_run(run.id)
+    return Response(status_code=204)
+
+
+@router.get(
+    "/{video_id}/frames/{index}.jpg",
+    response_class=Response,
+    responses={200: {"content": {"image/jpeg": {}}}, **_ERRORS},
+)
+def get_frame(
+    services: ServicesDep,
+    video_id: VideoId,
+    index: Annotated[int, Path(description="0-based frame index")],
+) -> Response:
+    """One frame as JPEG (decoded once, then served from an in-memory LRU)."""
+    video = require_video(services, video_id)
+    if not 0 <= index < video.frames:
+        raise not_found("frame", f"{index} of video {video_id} (0..{video.frames - 1})")
+    data = services.frames.jpeg(video, index)
+    # Ids are never reused and frames never change: let the browser keep them.
+    cache = {"Cache-Control": "private, max-age=86400"}
+    return Response(data, media_type="image/jpeg", headers=cache)
+
+
+# --------------------------------------------------------------------------- annotations
+
+
+@router.post(
+    "/{video_id}/annotations", status_code=201, response_model=AnnotationOut, responses=_ERRORS
+)
+def put_annotation(video_id: VideoId, body: AnnotationIn, services: ServicesDep) -> AnnotationOut:
+    """Store a user keyframe (replaces an earlier one on the same frame)."""
+    video = require_video(services, video_id)
+    check_frame(body.frame, video)
+    box = check_box(body.box, video)
+    record = AnnotationRecord(video_id, body.frame, box, time.time())
+    services.store.put_annotation(record)
+    return AnnotationOut.from_record(record)
+
+
+@router.get("/{video_id}/annotations", response_model=list[AnnotationOut], responses=_ERRORS)
+def list_annotations(video_id: VideoId, services: ServicesDep) -> list[AnnotationOut]:
+    require_video(services, video_id)
+    return [AnnotationOut.from_record(a) for a in services.store.list_annotations(video_id)]
+
+
+@router.delete("/{video_id}/annotations/{frame}", status_code=204, responses=_ERRORS)
+def delete_annotation(
+    services: ServicesDep,
+    video_id: VideoId,
+    frame: Annotated[int, Path(ge=0, le=10_000_000)],
+) -> Response:
+    require_video(services, video_id)
+    if not services.store.delete_annotation(video_id, frame):
+        raise not_found("annotation on frame", frame)
+    return Response(status_code=204)
+
+
+# --------------------------------------------------------------------------- tracks
+
+
+@router.get(
+    "/{video_id}/track",
+    response_model=TrackOut,
+    responses={
+        200: {"content": {"text/plain": {}, "text/csv": {}}},
+        **_ERRORS,
+    },
+)
+def get_track(
+    services: ServicesDep,
+    video_id: VideoId,
+    format: Annotated[TrackFormat, Query(description="otb | got10k | csv | json")] = "json",
+) -> Response:
+    """The video's annotation track, as a downloadable file: user keyframes win over
+    tracked boxes, and on each frame the most recently created run that traced it wins.
+    See :mod:`app.tracks` for the formats."""
+    video = require_video(services, video_id)
+    track = merge_track(
+        video,
+        services.store.list_annotations(video_id),
+        services.store.list_runs(video_id=video_id, limit=1_000_000),
+        services.data,
+    )
+    body = export(track, video, format, services.data.tmp)
+    filename = f"{video_id}_track.{SUFFIXES[format]}"
+    return Response(
+        body,
+        media_type=MEDIA_TYPES[format],
+        headers={"Content-Disposition": f'attachment; filename="{filename}"'},
+    )

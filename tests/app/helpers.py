@@ -1,0 +1,152 @@
+"""Helpers for the web app tests: small synthetic videos, fast tracker settings, clients."""
+
+from __future__ import annotations
+
+import io
+import json
+import time
+import zipfile
+from collections.abc import Callable, Iterator
+from contextlib import contextmanager
+from dataclasses import replace
+from pathlib import Path
+from typing import Any
+
+import cv2
+import numpy as np
+from fastapi.testclient import TestClient
+
+from app.main import create_app
+from app.settings import Settings
+from tracker_core.params import TrackerParams
+from tracker_core.synthetic import SyntheticConfig, make_sequence, write_video
+
+#: The real tracker with far less work per frame (~0.15 s on one thread here).
+FAST = TrackerParams(
+    init_positives=20,
+    init_negatives=50,
+    init_transform_pool=81,
+    init_transform_batch=81,
+    init_iterations=2,
+    n_candidates=16,
+    update_iterations=1,
+    max_iter=3,
+    hard_negative_pool=32,
+    hard_negatives=8,
+    init_memory_positives=20,
+    init_memory_negatives=50,
+    frame_negatives=5,
+    confidence_batch=16,
+    transform_batch=27,
+)
+WIDTH, HEIGHT = 160, 120
+
+
+def synthetic(n_frames: int, seed: int = 1):
+    return make_sequence(
+        SyntheticConfig(
+            width=WIDTH,
+            height=HEIGHT,
+            n_frames=n_frames,
+            seed=seed,
+            target_size=(30.0, 50.0),
+            camera_pan=2.0,
+            occlusion=False,
+        )
+    )
+
+
+def video_bytes(tmp: Path, n_frames: int, seed: int = 1) -> tuple[bytes, list[float]]:
+    """An mp4 of a synthetic sequence and its first ground-truth box."""
+    seq = synthetic(n_frames, seed)
+    path = tmp / f"synthetic_{n_frames}_{seed}.mp4"
+    write_video(seq.frames, path, fps=25.0)
+    return path.read_bytes(), [float(v) for v in seq.groundtruth[0]]
+
+
+def images_zip(
+    n_frames: int, names: Callable[[int], str] = lambda i: f"img/{i + 1:04d}.png"
+) -> bytes:
+    seq = synthetic(n_frames)
+    buf = io.BytesIO()
+    with zipfile.ZipFile(buf, "w", zipfile.ZIP_DEFLATED) as zf:
+        for i, frame in enumerate(seq.frames):
+            ok, png = cv2.imencode(".png", cv2.cvtColor(frame, cv2.COLOR_RGB2BGR))
+            assert ok
+            zf.writestr(names(i), png.tobytes())
+    return buf.getvalue()
+
+
+def app_settings(data_dir: Path, **overrides: Any) -> Settings:
+    base = Settings(
+        data_dir=data_dir,
+        tracker_params=FAST,
+        torch_threads=1,
+        seed_demo=False,
+        heartbeat_seconds=1.0,
+        shutdown_grace_seconds=30.0,
+    )
+    return replace(base, **overrides)
+
+
+@contextmanager
+def running_app(data_dir: Path, **overrides: Any) -> Iterator[TestClient]:
+    with TestClient(create_app(app_settings(data_dir, **overrides))) as client:
+        yield client
+
+
+def upload(client: TestClient, data: bytes, filename: str = "clip.mp4", **fields: str):
+    return client.post("/api/videos", files={"file": (filename, data)}, data=fields)
+
+
+def wait_for(client: TestClient, run_id: str, statuses: set[str], timeout: float = 60.0) -> dict:
+    deadline = time.monotonic() + timeout
+    while True:
+        run = client.get(f"/api/runs/{run_id}").json()
+        if run["status"] in statuses:
+            return run
+        if time.monotonic() > deadline:
+            raise AssertionError(f"run {run_id} still {run['status']} after {timeout}s")
+        time.sleep(0.05)
+
+
+def wait_for_frames(client: TestClient, run_id: str, n: int, timeout: float = 60.0) -> dict:
+    deadline = time.monotonic() + timeout
+    while True:
+        run = client.get(f"/api/runs/{run_id}").json()
+        if run["frames_done"] >= n or run["status"] not in ("queued", "running"):
+            return run
+        if time.monotonic() > deadline:
+            raise AssertionError(f"run {run_id} did only {run['frames_done']} frames")
+        time.sleep(0.02)
+
+
+def parse_sse(lines: Iterator[str]) -> list[dict[str, Any]]:
+    """SSE lines -> [{"id": int, "event": str, "data": dict}] (comments and retry skipped)."""
+    events, current = [], {}
+    for line in lines:
+        if line == "":
+            if "event" in current:
+                events.append(current)
+            current = {}
+        elif line.startswith(":") or line.startswith("retry:"):
+            continue
+        else:
+            key, _, value = line.partition(": ")
+            current[key] = (
+                int(value) if key == "id" else json.loads(value) if key == "data" else value
+            )
+    if "event" in current:
+        events.append(current)
+    return events
+
+
+def read_events(client: TestClient, run_id: str, **headers: str) -> list[dict[str, Any]]:
+    with client.stream("GET", f"/api/runs/{run_id}/events", headers=headers) as resp:
+        assert resp.status_code == 200, resp.read()
+        assert resp.headers["content-type"].startswith("text/event-stream")
+        return parse_sse(resp.iter_lines())
+
+
+def frame_array(n: int) -> np.ndarray:
+    return synthetic(n).frames
