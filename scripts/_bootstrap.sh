@@ -13,9 +13,13 @@ STAMP="$VENV/.timr-installed"
 if [ ! -f "$STAMP" ] || [ "$ROOT/pyproject.toml" -nt "$STAMP" ]; then
   echo "[timr] installing dependencies (first run only)" >&2
   # PyPI's default torch wheel is a multi-GB CUDA build: take a local/CPU one first.
+  # A local CPU wheel (pip's find-links) is used when there is one; else PyTorch's CPU index.
   if ! "$VENV/bin/python" -c "import torch" 2>/dev/null; then
-    "$VENV/bin/pip" install -q --no-index torch==2.13.0 2>/dev/null \
-      || "$VENV/bin/pip" install -q torch==2.13.0 --index-url https://download.pytorch.org/whl/cpu
+    if "$VENV/bin/pip" install -q --no-index --no-deps torch==2.13.0 2>/dev/null; then
+      "$VENV/bin/pip" install -q torch==2.13.0  # its dependencies, from the package index
+    else
+      "$VENV/bin/pip" install -q torch==2.13.0 --extra-index-url https://download.pytorch.org/whl/cpu
+    fi
   fi
   "$VENV/bin/pip" install -q -e "$ROOT[dev]"
   # vot-toolkit (metric cross-checks only) requires opencv-python, which would shadow the
