@@ -366,8 +366,24 @@ def versions() -> dict[str, str]:
 
 
 def _worker_init(threads: int) -> None:
+    _die_with_parent()
     torch.set_num_threads(threads)
     cv2.setNumThreads(threads)
+
+
+def _die_with_parent() -> None:
+    """Linux: a worker gets SIGTERM when the eval process dies, even by SIGKILL.
+
+    Without it a killed `timr eval` left its workers tracking on as orphans (seen here).
+    """
+    try:
+        import ctypes
+        import signal
+
+        libc = ctypes.CDLL("libc.so.6", use_errno=True)
+        libc.prctl(1, signal.SIGTERM)  # PR_SET_PDEATHSIG
+    except (OSError, AttributeError):  # not Linux / no glibc: best effort only
+        pass
 
 
 def _available_cores() -> int:
