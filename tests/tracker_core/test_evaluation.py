@@ -12,13 +12,13 @@ import cv2
 import numpy as np
 import pytest
 
+from tests.clips import easy_clip
 from tracker_core import cli, evaluation
 from tracker_core.cli import main
 from tracker_core.datasets import Sequence, read_otb_boxes, write_otb_boxes
 from tracker_core.evaluation import EvalConfig, run_evaluation, run_tracker
 from tracker_core.params import TrackerParams
 from tracker_core.peers import TrackResult
-from tracker_core.synthetic import SyntheticConfig, make_sequence
 
 DATA = Path(__file__).resolve().parents[2].parent / "shared" / "data"
 N_FRAMES = 8
@@ -31,19 +31,7 @@ SEQ_KEYS = {"auc", "auc_std", "prec20", "norm_prec20", "fps", "seeds"}
 
 
 def _clip(seed: int) -> Any:
-    config = SyntheticConfig(
-        n_frames=N_FRAMES,
-        seed=seed,
-        width=160,
-        height=120,
-        target_size=(40.0, 50.0),
-        speed=2.0,
-        camera_pan=0.0,
-        occlusion=False,
-        illumination=False,
-        blur=False,
-    )
-    return make_sequence(config)
+    return easy_clip(N_FRAMES, seed)
 
 
 def _write_frames(folder: Path, frames: np.ndarray) -> None:

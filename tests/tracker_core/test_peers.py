@@ -8,6 +8,7 @@ from typing import Any
 import numpy as np
 import pytest
 
+from tests.clips import easy_clip
 from tracker_core.boxes import iou_cxcywh, xywh_to_cxcywh
 from tracker_core.params import TrackerParams
 from tracker_core.peers import (
@@ -19,7 +20,7 @@ from tracker_core.peers import (
     peer_spec,
     to_cv_rect,
 )
-from tracker_core.synthetic import SyntheticConfig, SyntheticSequence, make_sequence
+from tracker_core.synthetic import SyntheticSequence
 
 NANO_DIR = Path(__file__).resolve().parents[2].parent / "shared" / "peers" / "nanotrack_v2"
 # A cheaper first frame than the thesis defaults: this tests the wrapper, not TIMR.
@@ -31,19 +32,7 @@ FAST = TrackerParams(
 @pytest.fixture(scope="module")
 def clip() -> SyntheticSequence:
     """An easy clip (no occlusion, blur or lighting changes): every peer should follow it."""
-    config = SyntheticConfig(
-        n_frames=6,
-        seed=3,
-        width=160,
-        height=120,
-        target_size=(40.0, 50.0),
-        speed=2.0,
-        camera_pan=0.0,
-        occlusion=False,
-        illumination=False,
-        blur=False,
-    )
-    return make_sequence(config)
+    return easy_clip(6, seed=3)
 
 
 def _run(peer: SingleObjectTracker, clip: SyntheticSequence, n: int) -> list[TrackResult]:
