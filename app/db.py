@@ -112,6 +112,10 @@ class RunRecord:
         """One past the last frame this run covers when complete."""
         return self.start_frame + self.frames_total
 
+    @property
+    def progress(self) -> float:
+        return min(1.0, self.frames_done / self.frames_total) if self.frames_total else 0.0
+
 
 @dataclass(frozen=True, slots=True)
 class AnnotationRecord:

@@ -48,21 +48,11 @@ class VideoOut(BaseModel):
     init_box: list[float] | None = Field(description="a suggested first box (the demo's)")
     created_at: float
 
+    model_config = ConfigDict(from_attributes=True)  # read straight off a VideoRecord
+
     @classmethod
     def from_record(cls, v: VideoRecord) -> VideoOut:
-        return cls(
-            id=v.id,
-            name=v.name,
-            kind=v.kind,
-            frames=v.frames,
-            fps=v.fps,
-            width=v.width,
-            height=v.height,
-            rotation=v.rotation,
-            size_bytes=v.size_bytes,
-            init_box=list(v.init_box) if v.init_box else None,
-            created_at=v.created_at,
-        )
+        return cls.model_validate(v)
 
 
 class RunCreate(_Strict):
@@ -101,30 +91,11 @@ class RunOut(BaseModel):
     started_at: float | None
     finished_at: float | None
 
+    model_config = ConfigDict(from_attributes=True)  # RunRecord, incl. its properties
+
     @classmethod
     def from_record(cls, r: RunRecord) -> RunOut:
-        return cls(
-            id=r.id,
-            video_id=r.video_id,
-            status=r.status,
-            mode=r.mode,
-            seed=r.seed,
-            weights=r.weights,
-            start_frame=r.start_frame,
-            end_frame=r.end_frame,
-            box=list(r.box),
-            frames_total=r.frames_total,
-            frames_done=r.frames_done,
-            progress=min(1.0, r.frames_done / r.frames_total) if r.frames_total else 0.0,
-            last_frame=r.last_frame,
-            fps=r.fps,
-            error=r.error,
-            parent_id=r.parent_id,
-            resumed_at=list(r.resumed_at),
-            created_at=r.created_at,
-            started_at=r.started_at,
-            finished_at=r.finished_at,
-        )
+        return cls.model_validate(r)
 
 
 class BoxesOut(BaseModel):
