@@ -191,14 +191,18 @@ class Store:
         with self._tx() as c:
             c.execute("INSERT OR REPLACE INTO meta (key, value) VALUES (?, ?)", (key, value))
 
+    def _insert(self, table: str, row: dict[str, object]) -> None:
+        """One row; column names come from our record dataclasses, never from a request."""
+        cols = ", ".join(row)
+        marks = ", ".join("?" for _ in row)
+        with self._tx() as c:
+            c.execute(f"INSERT INTO {table} ({cols}) VALUES ({marks})", tuple(row.values()))
+
     # ---------------------------------------------------------------- videos
     def add_video(self, video: VideoRecord) -> None:
         d = {f.name: getattr(video, f.name) for f in fields(VideoRecord)}
         d["init_box"] = json.dumps(list(video.init_box)) if video.init_box else None
-        cols = ", ".join(d)
-        marks = ", ".join("?" for _ in d)
-        with self._tx() as c:
-            c.execute(f"INSERT INTO videos ({cols}) VALUES ({marks})", tuple(d.values()))
+        self._insert("videos", d)
 
     def get_video(self, video_id: str) -> VideoRecord | None:
         rows = self._query("SELECT * FROM videos WHERE id = ?", (video_id,))
@@ -223,10 +227,7 @@ class Store:
         d = {f.name: getattr(run, f.name) for f in fields(RunRecord)}
         d["box"] = json.dumps(list(run.box))
         d["resumed_at"] = json.dumps(list(run.resumed_at))
-        cols = ", ".join(d)
-        marks = ", ".join("?" for _ in d)
-        with self._tx() as c:
-            c.execute(f"INSERT INTO runs ({cols}) VALUES ({marks})", tuple(d.values()))
+        self._insert("runs", d)
 
     def get_run(self, run_id: str) -> RunRecord | None:
         rows = self._query("SELECT * FROM runs WHERE id = ?", (run_id,))

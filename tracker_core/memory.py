@@ -70,7 +70,7 @@ class Memory:
             dropped = self._frames.popleft()
         return dropped
 
-    def replace_oldest_matching(self, index: int, samples: FrameSamples) -> None:
+    def replace_frame(self, index: int, samples: FrameSamples) -> None:
         for i, f in enumerate(self._frames):
             if f.index == index:
                 self._frames[i] = samples
@@ -110,6 +110,4 @@ class Memories:
         aged = self.short.push(samples)
         self.long.push(samples)
         if aged is not None:  # left the short window: thin it out in the long memory
-            self.long.replace_oldest_matching(
-                aged.index, aged.subsample(self._rng, self._long_keep)
-            )
+            self.long.replace_frame(aged.index, aged.subsample(self._rng, self._long_keep))
