@@ -71,8 +71,21 @@ def default_checkpoint() -> Checkpoint:
     return random_checkpoint()
 
 
+RANDOM = "random"  # a `weights` name: the seeded random backbone even when a model ships
+
+
 def load_network(weights: Path | str | None, mode: Mode) -> tuple[TIMRNet, Checkpoint]:
-    """A network ready for online tracking in ``mode``; ``weights=None`` is the default."""
-    ckpt = default_checkpoint() if weights is None else load_checkpoint(weights)
+    """A network ready for online tracking in ``mode``.
+
+    ``weights``: None (the shipped model, else the random backbone), ``"random"`` (the
+    random backbone, no offline training: the baseline rows of docs/results.md), or a
+    checkpoint path.
+    """
+    if weights is None:
+        ckpt = default_checkpoint()
+    elif str(weights) == RANDOM:
+        ckpt = random_checkpoint()
+    else:
+        ckpt = load_checkpoint(weights)
     net = build_network(ckpt, mode)
     return net, ckpt

@@ -1,0 +1,82 @@
+"""`timr train`: the command line of :func:`tracker_core.training.train`."""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import shlex
+import sys
+from pathlib import Path
+
+from tracker_core.training.config import TrainConfig
+
+
+def _names(text: str) -> tuple[str, ...]:
+    return tuple(n.strip() for n in text.split(",") if n.strip())
+
+
+def add_parser(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
+    d = TrainConfig()
+    tr = sub.add_parser(
+        "train",
+        help="offline training of conv4-fc5 (multi-/single-domain), resumable",
+        description="Train TIMR's conv4-fc5 offline on annotated sequences; validate by "
+        "tracking held-out sequences; keep the best checkpoint. Re-running the same command "
+        "resumes from OUT.state.",
+    )
+    tr.add_argument(
+        "--data", type=Path, action="append", required=True, help="dataset root; repeatable"
+    )
+    tr.add_argument("--mode", choices=("mt", "st"), default=d.mode)
+    tr.add_argument("--domains", choices=("md", "sd"), default=d.domains)
+    tr.add_argument("--out", type=Path, required=True, help="best checkpoint (.pt, fp16)")
+    tr.add_argument("--seed", type=int, default=d.seed)
+    tr.add_argument(
+        "--backbone",
+        default=d.backbone,
+        help="conv1-3 source: 'random', a TIMR checkpoint .pt, or imagenet-vgg-m.mat",
+    )
+    tr.add_argument("--visits", type=int, default=d.visits, help="domain visits (2 steps each)")
+    tr.add_argument("--validate-every", type=int, default=d.validate_every)
+    tr.add_argument("--patience", type=int, default=d.patience)
+    tr.add_argument(
+        "--validation",
+        type=_names,
+        default=d.validation,
+        help=f"held-out sequence names (default: {','.join(d.validation)}); '' for none",
+    )
+    tr.add_argument("--validation-frames", type=int, default=d.validation_frames)
+    tr.add_argument("--frames-per-domain", type=int, default=d.frames_per_domain)
+    tr.add_argument("--synthetic", type=int, default=d.synthetic_domains, help="synthetic domains")
+    tr.add_argument("--optimiser", choices=("sgd", "adam"), default=d.optimiser)
+    tr.add_argument("--lr", type=float, default=d.lr)
+    tr.add_argument("--restart", action="store_true", help="ignore OUT.state, start over")
+    tr.set_defaults(func=cmd_train)
+
+
+def cmd_train(args: argparse.Namespace) -> int:
+    from tracker_core.training.loop import train
+
+    try:
+        config = TrainConfig(
+            mode=args.mode,
+            domains=args.domains,
+            seed=args.seed,
+            backbone=str(args.backbone),
+            visits=args.visits,
+            validate_every=args.validate_every,
+            patience=args.patience,
+            validation=args.validation,
+            validation_frames=args.validation_frames,
+            frames_per_domain=args.frames_per_domain,
+            synthetic_domains=args.synthetic,
+            optimiser=args.optimiser,
+            lr=args.lr,
+        )
+        command = "timr " + shlex.join(sys.argv[1:]) if sys.argv[1:2] == ["train"] else ""
+        out = train(config, args.data, args.out, restart=args.restart, command=command)
+    except (ValueError, FileNotFoundError) as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+    logging.getLogger(__name__).info("wrote %s", out)
+    return 0

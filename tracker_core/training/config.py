@@ -1,0 +1,54 @@
+"""Every offline-training setting in one frozen dataclass (recorded in checkpoints)."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Literal
+
+from tracker_core.actions import Mode
+
+Domains = Literal["md", "sd"]
+Optimiser = Literal["sgd", "adam"]
+
+
+@dataclass(frozen=True, slots=True)
+class TrainConfig:
+    mode: Mode = "mt"
+    # md: one fc6-fc9 head set per training sequence (thesis 3.5.3); sd: one shared set.
+    domains: Domains = "md"
+    seed: int = 0
+    # --- the backbone: "random" (the calibrated random conv1-3 of tracker_core.models), a
+    # TIMR checkpoint (.pt, conv1-fc5 taken from it) or MatConvNet imagenet-vgg-m.mat.
+    backbone: str = "random"
+    # --- data (sequences come from the data roots; validation ones are held out)
+    frames_per_domain: int = 60  # evenly spaced annotated frames cached per sequence
+    synthetic_domains: int = 6  # synthetic sequences with textures cut from training frames
+    synthetic_frames: int = 60
+    validation: tuple[str, ...] = ("Bird2", "Surfer", "person11", "Toy")
+    validation_frames: int = 60  # frames tracked per validation sequence
+    margin_cells: int = 8  # search-region margin of the cached conv3 maps (x8 input px)
+    # --- steps: one "visit" = a Transformation-Net step then a Confidence-Net step on one
+    # domain (the other head untouched), as the thesis alternates them.
+    visits: int = 6000
+    frames_per_visit: int = 3  # each gives 27 balanced transformation samples (81 in all)
+    positives: int = 32  # MDNet offline batches: 32 positives, 96 negatives
+    negatives: int = 96
+    optimiser: Optimiser = "sgd"
+    lr: float = 0.001  # thesis 3.5.5: SGD 0.001, momentum 0.9, weight decay 0.0005
+    head_lr_multiplier: float = 10.0
+    momentum: float = 0.9
+    weight_decay: float = 0.0005
+    grad_clip: float = 10.0
+    # --- validation by tracking AUC, early stopping
+    validate_every: int = 500  # visits
+    patience: int = 4  # validations without improvement before stopping
+
+    def __post_init__(self) -> None:
+        if self.mode not in ("mt", "st"):
+            raise ValueError(f"mode must be 'mt' or 'st', got {self.mode!r}")
+        if self.domains not in ("md", "sd"):
+            raise ValueError(f"domains must be 'md' or 'sd', got {self.domains!r}")
+        if self.optimiser not in ("sgd", "adam"):
+            raise ValueError(f"optimiser must be 'sgd' or 'adam', got {self.optimiser!r}")
+        if min(self.visits, self.validate_every, self.frames_per_domain, self.frames_per_visit) < 1:
+            raise ValueError("visits, validate_every, frames_per_domain, frames_per_visit: >= 1")

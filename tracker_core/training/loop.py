@@ -1,0 +1,460 @@
+"""``train(config, roots, out)``: multi- or single-domain offline training of conv4-fc5.
+
+What trains. conv1-conv3 stay frozen at their initialisation (the calibrated random
+backbone, a TIMR checkpoint's, or VGG-M's): NOTES-cpu measured that training them from
+scratch on 17 short domains over-fits and hurt tracking, and freezing them lets every
+frame be cached once as a conv3 map (tracker_core.training.domains), which makes a
+training visit a few milliseconds instead of ~1 s of crops. conv4, fc5 and the heads
+(fc6-fc9: one set per domain in MD, one shared set in SD) train, as the thesis'
+Algorithm: each visit runs one Transformation-Net step and then one Confidence-Net step
+on one domain, each loss touching only its own head (the other is untouched: SGD skips
+parameters without gradient).
+
+Validation measures what matters: the tracker (its online adaptation included) runs on
+held-out *training* sequences and the mean AUC of their first frames is the score. The
+untrained network is validated first, so "best" can be "no offline training"; the best
+checkpoint is kept, and training stops after ``patience`` validations without a gain.
+
+Feature scale. Online learning rates were tuned for the random conv4-fc5; a trained fc5
+whose activations grow many-fold would make them diverge (NOTES-cpu). Every exported
+network therefore has conv4 and fc5 rescaled (weights and biases, which ReLU commutes
+with) so their RMS activation on a fixed probe set equals the untrained network's.
+
+Resuming. The full state (weights, optimiser, both generators, history, best so far) is
+written atomically next to ``out`` after every validation; a second run with the same
+config continues from it (domain caches are rebuilt deterministically from the seed).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import json
+import logging
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+
+from tracker_core import __version__
+from tracker_core.boxes import Box
+from tracker_core.datasets import Sequence, find_sequences
+from tracker_core.metrics import score_sequence
+from tracker_core.models import random_checkpoint
+from tracker_core.network import (
+    Checkpoint,
+    ModelConfig,
+    TIMRNet,
+    build_network,
+    calibrate_backbone,
+    load_checkpoint,
+    save_checkpoint,
+    to_input,
+)
+from tracker_core.params import TrackerParams
+from tracker_core.runner import boxes_xywh, track_sequence
+from tracker_core.tracker import TIMRTracker
+from tracker_core.training.config import TrainConfig
+from tracker_core.training.domains import (
+    Batch,
+    Domain,
+    build_domain,
+    draw_batch,
+    synthetic_sequences,
+    texture_crops,
+)
+
+log = logging.getLogger(__name__)
+
+STATE_FORMAT = "timr-train-state"
+_HEAD_PREFIXES = ("transform_heads.", "confidence_heads.")
+
+
+def state_path(out: Path) -> Path:
+    return out.with_name(out.name + ".state")
+
+
+@dataclass
+class Split:
+    train: list[Sequence]
+    validation: list[Sequence]
+
+
+def split_sequences(roots: list[Path], validation: tuple[str, ...]) -> Split:
+    """Training and held-out validation sequences of the data roots, by name."""
+    seqs: list[Sequence] = []
+    for root in roots:
+        root = Path(root)
+        if root.resolve().name == "eval":
+            raise ValueError(f"{root}: refusing to train on an evaluation set")
+        found = find_sequences(root)
+        if not found:
+            raise ValueError(f"{root}: no sequences found")
+        seqs.extend(found)
+    names = {s.name for s in seqs}
+    missing = [v for v in validation if v not in names]
+    if missing:
+        raise ValueError(f"validation sequences not in the data: {', '.join(missing)}")
+    val = [s for s in seqs if s.name in validation]
+    train = [s for s in seqs if s.name not in validation]
+    if not train:
+        raise ValueError("no training sequences left after holding out the validation ones")
+    return Split(train, val)
+
+
+# --------------------------------------------------------------------------- domains
+
+
+def _cache_key(config: TrainConfig, split: Split, roots: list[Path]) -> str:
+    """What the cached conv3 maps depend on (not the mode, heads or optimiser)."""
+    key = {
+        "code": __version__,
+        "backbone": config.backbone,
+        "roots": sorted(str(Path(r).resolve()) for r in roots),
+        "train": sorted(s.name for s in split.train),
+        "frames": config.frames_per_domain,
+        "margin": config.margin_cells,
+        "synthetic": (config.synthetic_domains, config.synthetic_frames, config.seed),
+    }
+    return hashlib.sha256(json.dumps(key, sort_keys=True).encode()).hexdigest()[:16]
+
+
+def cached_domains(
+    config: TrainConfig, split: Split, net: TIMRNet, roots: list[Path], cache_dir: Path
+) -> list[Domain]:
+    """The training domains, from ``cache_dir`` when an identical run already built them.
+
+    Building them is most of a short run's time (one backbone pass per cached frame), and
+    MD/SD/ST runs over the same data share them.
+    """
+    path = cache_dir / f"domains-{_cache_key(config, split, roots)}.pt"
+    if path.exists():
+        try:
+            domains = torch.load(path, map_location="cpu", weights_only=False)
+            log.info("loaded the cached conv3 maps from %s", path)
+            return list(domains)
+        except Exception as exc:  # a cut write: rebuild it
+            log.warning("ignoring an unreadable cache %s (%s)", path, exc)
+    sequences = list(split.train)
+    if config.synthetic_domains:
+        textures = texture_crops(split.train, 24, np.random.default_rng(config.seed + 1))
+        sequences += synthetic_sequences(
+            config.synthetic_domains, config.synthetic_frames, textures, config.seed
+        )
+    domains = []
+    for k, seq in enumerate(sequences):
+        domains.append(
+            build_domain(seq, net.backbone, config.frames_per_domain, config.margin_cells)
+        )
+        log.info("cached %s (%d/%d)", seq.name, k + 1, len(sequences))
+    cache_dir.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(path.name + ".tmp")
+    torch.save(domains, tmp)
+    tmp.replace(path)
+    return domains
+
+
+# --------------------------------------------------------------------------- networks
+
+
+def initial_network(config: TrainConfig, n_heads: int) -> TIMRNet:
+    """conv1-fc5 from the configured backbone source, fresh heads for ``n_heads`` domains."""
+    source = config.backbone
+    if source == "random":
+        ckpt = random_checkpoint()
+    elif source.endswith(".mat"):
+        from tracker_core.training.matconvnet import load_vgg_m
+
+        ckpt = random_checkpoint()  # conv4-fc5 stay the seeded random ones
+        net = build_network(ckpt, config.mode)
+        load_vgg_m(net.backbone, source)
+        # Unit-variance conv outputs, as the random backbone: online lrs then transfer.
+        from tracker_core.models import calibration_crops
+
+        calibrate_backbone(net.backbone, to_input(calibration_crops()))
+        ckpt = Checkpoint(net.config, net.state_dict(), {"kind": "vgg-m", "path": source})
+    else:
+        ckpt = load_checkpoint(source)
+    net = TIMRNet(ModelConfig(mode=config.mode, n_domains=n_heads))
+    shared = {k: v for k, v in ckpt.state_dict.items() if not k.startswith(_HEAD_PREFIXES)}
+    net.load_state_dict(shared, strict=False)
+    net.reset_heads(torch.Generator().manual_seed(config.seed))
+    for p in net.backbone.parameters():
+        p.requires_grad_(False)
+    return net
+
+
+def shared_state(net: TIMRNet) -> dict[str, torch.Tensor]:
+    return {
+        k: v.detach().clone()
+        for k, v in net.state_dict().items()
+        if not k.startswith(_HEAD_PREFIXES)
+    }
+
+
+def activation_rms(net: TIMRNet, probe: torch.Tensor) -> tuple[float, float]:
+    """RMS of conv4 and fc5 activations (eval mode) on ``probe`` conv3 features."""
+    with torch.no_grad():
+        x4 = F.relu(net.conv4(probe.flatten(1)))
+        x5 = F.relu(net.fc5(x4))
+    return float(x4.pow(2).mean().sqrt()), float(x5.pow(2).mean().sqrt())
+
+
+def export_network(
+    config: TrainConfig,
+    state: dict[str, torch.Tensor],
+    probe: torch.Tensor,
+    ref: tuple[float, float],
+) -> TIMRNet:
+    """A one-domain tracking network from ``state``, conv4/fc5 rescaled to ``ref`` RMS."""
+    net = TIMRNet(ModelConfig(mode=config.mode))
+    net.load_state_dict(state, strict=False)
+    net.eval()
+    with torch.no_grad():
+        for layer, target, which in ((net.conv4, ref[0], 0), (net.fc5, ref[1], 1)):
+            rms = activation_rms(net, probe)[which]
+            if rms > 1e-8:
+                layer.weight.mul_(target / rms)
+                layer.bias.mul_(target / rms)
+    return net
+
+
+# --------------------------------------------------------------------------- validation
+
+
+def validate(net: TIMRNet, sequences: list[Sequence], config: TrainConfig) -> dict[str, float]:
+    """Tracking AUC of each validation sequence's first ``validation_frames`` frames."""
+    scores = {}
+    state = net.state_dict()
+    for seq in sequences:
+        tracker_net = build_network(Checkpoint(net.config, state), config.mode)
+        tracker = TIMRTracker(tracker_net, TrackerParams(mode=config.mode), config.seed)
+        box = Box.from_xywh(*seq.groundtruth[0])
+        frames = list(track_sequence(tracker, seq, box, 0, config.validation_frames))
+        gt = seq.groundtruth[: len(frames)]
+        scores[seq.name] = score_sequence(boxes_xywh(frames), gt).auc
+    return scores
+
+
+# --------------------------------------------------------------------------- training
+
+
+def _optimiser(net: TIMRNet, config: TrainConfig) -> torch.optim.Optimizer:
+    heads = [p for h in [*net.transform_heads, *net.confidence_heads] for p in h.parameters()]
+    body = [*net.conv4.parameters(), *net.fc5.parameters()]
+    groups = [
+        {"params": body, "lr": config.lr},
+        {"params": heads, "lr": config.lr * config.head_lr_multiplier},
+    ]
+    if config.optimiser == "adam":
+        return torch.optim.Adam(groups, lr=config.lr, weight_decay=config.weight_decay)
+    return torch.optim.SGD(
+        groups, lr=config.lr, momentum=config.momentum, weight_decay=config.weight_decay
+    )
+
+
+def _step(
+    net: TIMRNet,
+    opt: torch.optim.Optimizer,
+    logits: torch.Tensor,
+    target: torch.Tensor,
+    clip: float,
+) -> tuple[float, float]:
+    """One optimiser step on a cross-entropy loss; -> (loss, accuracy)."""
+    loss = F.cross_entropy(logits, target)
+    opt.zero_grad(set_to_none=True)  # the untouched head keeps grad None: SGD skips it
+    loss.backward()
+    params = [p for g in opt.param_groups for p in g["params"] if p.grad is not None]
+    torch.nn.utils.clip_grad_norm_(params, clip)
+    opt.step()
+    return float(loss.detach()), float((logits.argmax(-1) == target).float().mean())
+
+
+def train_visit(
+    net: TIMRNet, opt: torch.optim.Optimizer, batch: Batch, head: int, clip: float
+) -> tuple[float, float, float, float]:
+    """A Transformation-Net step, then a Confidence-Net step, on one domain's head.
+
+    -> (transformation loss, accuracy, confidence loss, accuracy)."""
+    net.train()
+    trans, _ = net(batch.transform_features, head)
+    t_loss, t_acc = _step(
+        net, opt, trans.reshape(-1, trans.shape[-1]), batch.transform_labels.reshape(-1), clip
+    )
+    _, conf = net(batch.confidence_features, head)
+    c_loss, c_acc = _step(net, opt, conf, batch.confidence_labels, clip)
+    return t_loss, t_acc, c_loss, c_acc
+
+
+def _probe(domains: list[Domain], config: TrainConfig) -> torch.Tensor:
+    """Fixed conv3 features (each domain's first-frame positives and negatives)."""
+    rng = np.random.default_rng(config.seed + 17)
+    feats = [draw_batch(d, rng, config.mode, 1, 8, 24).confidence_features for d in domains]
+    return torch.cat(feats)
+
+
+def _config_dict(config: TrainConfig) -> dict[str, Any]:
+    return dataclasses.asdict(config)
+
+
+def train(
+    config: TrainConfig,
+    roots: list[Path],
+    out: Path,
+    *,
+    restart: bool = False,
+    command: str = "",
+) -> Path:
+    """Train, validate, keep the best; -> ``out``, the best checkpoint (fp16 weights)."""
+    t_start = time.perf_counter()
+    out = Path(out)
+    split = split_sequences([Path(r) for r in roots], config.validation)
+    rng = np.random.default_rng(config.seed)
+    backbone_net = initial_network(config, 1)
+    log.info(
+        "caching conv3 maps: %d training sequences, %d synthetic; validation: %s",
+        len(split.train),
+        config.synthetic_domains,
+        ", ".join(s.name for s in split.validation) or "none",
+    )
+    domains = cached_domains(config, split, backbone_net, roots, out.parent / ".timr-cache")
+    log.info(
+        "cached %d domains, %d frames, %.0f MB",
+        len(domains),
+        sum(len(d.frames) for d in domains),
+        sum(d.nbytes for d in domains) / 1e6,
+    )
+    n_heads = len(domains) if config.domains == "md" else 1
+    net = initial_network(config, n_heads)
+    probe = _probe(domains, config)
+    ref = activation_rms(net, probe)
+    opt = _optimiser(net, config)
+    torch_rng = torch.Generator().manual_seed(config.seed)
+    net.dropout_generator = torch_rng
+
+    history: list[dict[str, Any]] = []
+    best: dict[str, Any] = {"auc": -1.0, "visit": -1, "state": shared_state(net)}
+    visit, bad = 0, 0
+    order: list[int] = []  # domains left in this cycle (popped from the end)
+    elapsed_before = 0.0
+    sp = state_path(out)
+    if sp.exists() and not restart:
+        saved = torch.load(sp, map_location="cpu", weights_only=False)
+        if saved.get("format") != STATE_FORMAT or saved.get("config") != _config_dict(config):
+            raise ValueError(f"{sp} holds a run with another config; pass --restart to start over")
+        net.load_state_dict(saved["net"])
+        opt.load_state_dict(saved["optimiser"])
+        rng.bit_generator.state = saved["rng"]
+        torch_rng.set_state(saved["torch_rng"])
+        history, best, visit, bad = saved["history"], saved["best"], saved["visit"], saved["bad"]
+        order[:] = saved["order"]
+        elapsed_before = saved["elapsed"]
+        log.info("resumed from %s at visit %d (best AUC %.3f)", sp, visit, best["auc"])
+
+    def save_state() -> None:
+        payload = {
+            "format": STATE_FORMAT,
+            "config": _config_dict(config),
+            "net": net.state_dict(),
+            "optimiser": opt.state_dict(),
+            "rng": rng.bit_generator.state,
+            "torch_rng": torch_rng.get_state(),
+            "history": history,
+            "best": best,
+            "visit": visit,
+            "bad": bad,
+            "order": list(order),
+            "elapsed": elapsed_before + time.perf_counter() - t_start,
+        }
+        sp.parent.mkdir(parents=True, exist_ok=True)
+        tmp = sp.with_name(sp.name + ".tmp")
+        torch.save(payload, tmp)
+        tmp.replace(sp)
+
+    def write_best() -> None:
+        final = export_network(config, best["state"], probe, ref)
+        meta = {
+            "kind": "offline-trained",
+            "train_config": _config_dict(config),
+            "command": command,
+            "code_version": __version__,
+            "data": sorted(d.name for d in domains),
+            "validation_sequences": [s.name for s in split.validation],
+            "best_visit": best["visit"],
+            "best_validation_auc": best["auc"],
+            "history": history,
+            "train_seconds": round(elapsed_before + time.perf_counter() - t_start, 1),
+        }
+        save_checkpoint(out, final, meta, half=True)
+
+    def run_validation() -> bool:
+        """Validate at ``visit``; True when training should stop."""
+        nonlocal bad
+        state = shared_state(net)
+        scores = validate(export_network(config, state, probe, ref), split.validation, config)
+        auc = float(np.mean(list(scores.values()))) if scores else 0.0
+        history.append({"visit": visit, "auc": auc, "per_sequence": scores, **running()})
+        improved = auc > best["auc"]
+        if improved:
+            best.update(auc=auc, visit=visit, state=state)
+            bad = 0
+        else:
+            bad += 1
+        log.info(
+            "visit %d: validation AUC %.3f (%s)%s",
+            visit,
+            auc,
+            ", ".join(f"{k} {v:.3f}" for k, v in scores.items()),
+            " best" if improved else f", no gain x{bad}",
+        )
+        write_best()
+        save_state()
+        return bad >= config.patience
+
+    window: dict[str, list[float]] = {"t_loss": [], "t_acc": [], "c_loss": [], "c_acc": []}
+
+    def running() -> dict[str, float]:
+        return {k: float(np.mean(v)) for k, v in window.items() if v}
+
+    if visit == 0 and not history and split.validation and run_validation():
+        visit = config.visits
+    while visit < config.visits:
+        if not order:
+            order = [int(i) for i in rng.permutation(len(domains))]
+        d = int(order.pop())
+        head = d if config.domains == "md" else 0
+        batch = draw_batch(
+            domains[d],
+            rng,
+            config.mode,
+            config.frames_per_visit,
+            config.positives,
+            config.negatives,
+        )
+
+        losses = train_visit(net, opt, batch, head, config.grad_clip)
+        for key, value in zip(window, losses, strict=True):
+            window[key].append(value)
+        visit += 1
+        if visit % 100 == 0:
+            log.info(
+                "visit %d: transformation loss %.3f acc %.3f, confidence loss %.3f acc %.3f",
+                visit,
+                *(running()[k] for k in ("t_loss", "t_acc", "c_loss", "c_acc")),
+            )
+        if visit % config.validate_every == 0 or visit == config.visits:
+            stop = run_validation() if split.validation else False
+            for v in window.values():
+                v.clear()
+            if stop:
+                log.info("no gain for %d validations: stopping", config.patience)
+                break
+    if not split.validation:
+        best.update(state=shared_state(net), visit=visit)
+    write_best()
+    save_state()
+    return out
