@@ -1,0 +1,285 @@
+"""Layer dropping (tracker_core.layerdrop): score, n*, median rule, split + cache, training."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+from tracker_core.layerdrop.blocks import BlockModel, Split, forward_macs, set_tail_trainable
+from tracker_core.layerdrop.cache import ImageSource, build_cache
+from tracker_core.layerdrop.data import ImageData, make_split, permutation_test_mask
+from tracker_core.layerdrop.models import MODELS, ModelSpec, build_model
+from tracker_core.layerdrop.score import (
+    GradientStats,
+    decide,
+    layer_score,
+    median_rule,
+    n_candidates,
+    standardise,
+)
+from tracker_core.layerdrop.train import TrainConfig, replayed_cut, train
+
+
+@pytest.fixture(autouse=True)
+def _one_thread() -> object:
+    """Tiny models on a shared 2-core machine: threads only add contention (10x slower)."""
+    before = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(before)
+
+
+# ----------------------------------------------------------------------------- score
+
+
+def test_score_is_zero_when_all_gradients_agree_in_sign() -> None:
+    # 2 weights, 3 iterations, every weight's gradients of one sign
+    g = torch.tensor([[0.5, -1.0], [1.5, -2.0], [1.0, -0.5]])
+    assert layer_score([g.sum(0)], [g.abs().sum(0)]) == pytest.approx(0.0)
+
+
+def test_score_is_one_when_gradients_cancel() -> None:
+    g = torch.tensor([[1.0, -3.0], [-1.0, 3.0]])
+    assert layer_score([g.sum(0)], [g.abs().sum(0)]) == pytest.approx(1.0)
+
+
+def test_score_hand_computed_over_two_tensors() -> None:
+    # weight a: grads 1, -1, 2 -> |sum| 2, sum|.| 4; weight b (other tensor): 3, 1 -> 4, 4
+    a = torch.tensor([1.0, -1.0, 2.0])
+    b = torch.tensor([3.0, 1.0])
+    p = layer_score([a.sum().reshape(1), b.sum().reshape(1)], [a.abs().sum(), b.abs().sum()])
+    assert p == pytest.approx(1 - (2 + 4) / (4 + 4))
+
+
+def test_score_of_a_layer_without_gradient_is_one() -> None:
+    assert layer_score([torch.zeros(3)], [torch.zeros(3)]) == 1.0
+
+
+def test_gradient_stats_accumulate_over_iterations() -> None:
+    w = torch.nn.Parameter(torch.zeros(2))
+    stats = GradientStats({"l": [w]})
+    for grad in ([1.0, 2.0], [-1.0, 2.0], [1.0, -2.0]):
+        w.grad = torch.tensor(grad)
+        stats.update()
+    # weight 0: |1| / 3, weight 1: |2| / 6 -> 1 - 3/9
+    assert stats.iterations == 3
+    assert stats.score("l") == pytest.approx(1 - 3 / 9)
+
+
+# -------------------------------------------------------------------- n* and the median
+
+
+def test_standardise_zero_mean_unit_std_and_constant_case() -> None:
+    s = standardise([0.1, 0.2, 0.6])
+    assert s.mean() == pytest.approx(0.0) and s.std() == pytest.approx(1.0)
+    assert np.all(standardise([0.3, 0.3, 0.3]) == 0.0)
+    assert standardise([]).size == 0
+
+
+@pytest.mark.parametrize(
+    ("scores", "expected"),
+    [
+        ([1.0, 0.5, -0.2, -1.3], 2),  # first + followed by -: index 1 -> 2 layers
+        ([0.8, -0.1, 0.9, -1.6], 1),  # the *first* transition wins
+        ([-0.5, 1.2, -0.7], 2),  # literal eq. 5.4: a leading negative is a candidate too
+        ([-1.0, -0.5, 0.4, 1.1], 0),  # rising scores: no + -> - transition
+        ([1.0, 0.5, 0.2], 0),  # the last layer is never a candidate
+        ([1.0, 0.0, -1.0], 0),  # 0 is neither positive nor negative
+        ([0.7], 0),
+        ([], 0),
+    ],
+)
+def test_n_candidates_eq_5_4(scores: list[float], expected: int) -> None:
+    assert n_candidates(scores) == expected
+
+
+@pytest.mark.parametrize(
+    ("candidates", "dropped", "expected"),
+    [
+        ([0.5, 1.5], [], True),  # nothing dropped yet
+        ([], [0.1], False),  # no candidates
+        ([0.2, 0.4, 1.0], [0.4, 0.1], True),  # M_c 0.4 >= M_d 0.25
+        ([0.2, 0.3], [0.4, 0.6, 0.2], False),  # M_c 0.25 < M_d 0.4
+        ([0.4], [0.4], True),  # equality drops
+    ],
+)
+def test_median_rule(candidates: list[float], dropped: list[float], expected: bool) -> None:
+    assert median_rule(candidates, dropped) is expected
+
+
+def test_decide_combines_standardisation_candidates_and_median() -> None:
+    scores = [0.9, 0.8, 0.1, 0.2]  # standardised: +, +, -, -
+    d = decide(scores, [])
+    assert d.n_drop == 2 and d.dropped_scores == d.standardised[:2]
+    blocked = decide(scores, [5.0])  # earlier drops had much higher scores
+    assert blocked.n_drop == 0 and blocked.median_candidates is not None
+
+
+# ------------------------------------------------------------------ split and cache
+
+
+@pytest.mark.parametrize("name", ["vgg11", "vgg16", "resnet18", "resnet50"])
+def test_models_forward_and_floor(name: str) -> None:
+    model = build_model(name, ModelSpec(in_channels=1, num_classes=10, image_size=32), seed=0)
+    assert model(torch.zeros(2, 1, 32, 32)).shape == (2, 10)
+    assert model.dense_floor == len(model) - model.n_conv + 1
+    assert forward_macs(model, (torch.zeros(1, 1, 32, 32),)) > forward_macs(
+        model, model.run((torch.zeros(1, 1, 32, 32),), 0, 2), 2
+    )
+
+
+def test_same_seed_same_weights() -> None:
+    a, b = (build_model("vgg11", ModelSpec(), seed=3) for _ in range(2))
+    for pa, pb in zip(a.parameters(), b.parameters(), strict=True):
+        assert torch.equal(pa, pb)
+
+
+def _tiny_data(n: int = 48, channels: int = 1, size: int = 32, classes: int = 10) -> ImageData:
+    g = torch.Generator().manual_seed(0)
+    images = torch.randint(0, 256, (n, channels, size, size), generator=g, dtype=torch.uint8)
+    return ImageData(images, torch.arange(n) % classes, 0.5, 0.25)
+
+
+def _train_bn_a_bit(model: BlockModel, data: ImageData) -> None:
+    """Move batch-norm running statistics away from their initial values."""
+    model.train()
+    with torch.no_grad():
+        for _ in range(3):
+            model(data.batch(torch.arange(len(data))))
+
+
+@pytest.mark.parametrize(
+    ("name", "cut"),
+    [("vgg11", 3), ("resnet18", 4), ("resnet18", 5), ("resnet50", 8), ("resnet50", 10)],
+)
+def test_tail_cache_plus_head_equals_full_model(
+    name: str, cut: int, tmp_path: pytest.TempPathFactory
+) -> None:
+    """Cut between and *inside* residual blocks (the skip input is cached): same logits."""
+    data = _tiny_data()
+    model = build_model(name, ModelSpec(), seed=1)
+    _train_bn_a_bit(model, data)
+    split = Split(model, cut)
+    set_tail_trainable(split)
+    model.eval()
+    cache = build_cache(split.tail, ImageSource(data), chunk=20, directory=tmp_path)  # type: ignore[arg-type]
+    assert cache.on_disk and len(cache) == len(data)
+    idx = torch.tensor([7, 0, 31, 47, 12])
+    with torch.no_grad():
+        full = model(data.batch(idx))
+        via_cache = split.head(cache.get(idx))[0]
+    torch.testing.assert_close(via_cache, full, rtol=1e-5, atol=1e-5)
+    inside_block = name.startswith("resnet") and model.names[cut].endswith(("conv2", "conv3"))
+    assert len(cache.arrays) == (2 if inside_block else 1)
+    cache.close()
+    assert not list(tmp_path.iterdir())  # type: ignore[attr-defined]
+
+
+def test_small_cache_stays_in_memory() -> None:
+    data = _tiny_data(8)
+    model = build_model("vgg11", ModelSpec(), seed=0).eval()
+    cache = build_cache(Split(model, 2).tail, ImageSource(data), memory_limit=1 << 30)
+    assert not cache.on_disk and len(cache) == 8
+
+
+def test_replayed_cut_takes_leading_units_only() -> None:
+    model = build_model("vgg11", ModelSpec(), seed=0)
+    schedule = {"conv1": 3, "conv2": 3, "conv3": 5}
+    assert [replayed_cut(model, schedule, k) for k in (2, 3, 4, 5)] == [0, 2, 2, 3]
+    assert replayed_cut(model, {"conv2": 1}, 4) == 0
+
+
+# ------------------------------------------------------------------------- training
+
+
+def _random_split(n: int = 160) -> object:
+    rng = np.random.default_rng(0)
+    labels = rng.integers(0, 4, n)
+    images = rng.integers(0, 60, (n, 1, 32, 32)).astype(np.uint8)
+    for k in range(4):  # a learnable signal: a bright quadrant per class
+        sel = labels == k
+        r, c = divmod(k, 2)
+        images[sel, :, r * 16 : r * 16 + 16, c * 16 : c * 16 + 16] += 150
+    return make_split("toy", images, labels, permutation_test_mask(n))
+
+
+def test_drop_and_freeze_with_same_schedule_compute_the_same_model() -> None:
+    data = _random_split()
+    spec = ModelSpec(num_classes=4)
+    base = TrainConfig(epochs=4, warmup=1, batch_size=32, lr=0.02)
+    schedule = {"conv1": 1, "conv2": 1, "conv3": 2}
+    m_freeze = build_model("vgg11", spec, seed=0)
+    r_freeze = train(
+        m_freeze, data, TrainConfig(**{**_fields(base), "strategy": "freeze", "schedule": schedule})
+    )
+    assert r_freeze.dropped_at == schedule
+    m_drop = build_model("vgg11", spec, seed=0)
+    r_drop = train(
+        m_drop, data, TrainConfig(**{**_fields(base), "strategy": "drop", "schedule": schedule})
+    )
+    assert [e.cut for e in r_drop.log] == [e.cut for e in r_freeze.log] == [0, 2, 3, 3]
+    for a, b in zip(m_freeze.parameters(), m_drop.parameters(), strict=True):
+        torch.testing.assert_close(a, b, rtol=1e-4, atol=1e-5)
+    assert (
+        r_drop.log[1].cache_seconds > 0
+        and r_drop.log[1].forward_macs < r_freeze.log[1].forward_macs
+    )
+    assert r_drop.accuracy == pytest.approx(r_freeze.accuracy)
+
+
+def test_sgd_trains_everything_and_tail_weights_stay_fixed_when_dropping() -> None:
+    data = _random_split()
+    r_sgd = train(
+        build_model("vgg11", ModelSpec(num_classes=4), 0),
+        data,
+        TrainConfig(strategy="sgd", epochs=3, warmup=1, batch_size=32, lr=0.02),
+    )
+    assert r_sgd.dropped_at == {} and all(e.cut == 0 for e in r_sgd.log)
+    assert r_sgd.cpu_s > 0 and r_sgd.to_json()["cpu_s"] == r_sgd.cpu_s
+    assert r_sgd.accuracy > 40.0  # 4 classes: well above chance
+    model = build_model("vgg11", ModelSpec(num_classes=4), 0)
+    schedule = {"conv1": 1}
+    before = model.units[0].body[0].weight.detach().clone()  # type: ignore[index]
+    r = train(
+        model,
+        data,
+        TrainConfig(strategy="drop", epochs=3, warmup=1, batch_size=32, lr=0.02, schedule=schedule),
+    )
+    assert r.dropped_at == schedule
+    # conv1 trained in epoch 1 only; the rest (the head, shared with the model) later too
+    assert not torch.equal(before, model.units[0].body[0].weight)  # type: ignore[index]
+    assert all(p.requires_grad for p in model.parameters())
+
+
+def _fields(config: TrainConfig) -> dict[str, object]:
+    return {f: getattr(config, f) for f in config.__dataclass_fields__}
+
+
+@pytest.mark.parametrize("name", MODELS[:4])
+def test_rule_driven_drop_runs(name: str) -> None:
+    data = _random_split(96)
+    r = train(
+        build_model(name, ModelSpec(num_classes=4, width=0.0625), 0),
+        data,
+        TrainConfig(strategy="drop", epochs=3, warmup=1, batch_size=32, lr=0.02),
+    )
+    assert len(r.log) == 3 and 0.0 <= r.accuracy <= 100.0
+    decided = [e.decision for e in r.log if e.decision is not None]
+    assert decided  # epoch 2 (after the warm-up, not the last) decides
+    assert all(0.0 <= p <= 1.0 for d in decided for p in d.scores)
+
+
+def test_timr_backbone_trains_and_splits() -> None:
+    """The tracker's own network: gradients reach conv1; tail+cache+head == full model."""
+    model = build_model("timr", ModelSpec(in_channels=3, num_classes=2, image_size=107), 0)
+    assert model.names == ["conv1", "conv2", "conv3", "conv4", "fc5", "cls"]
+    assert model.dense_floor == 3 and model.n_conv == 4
+    data = _tiny_data(2, channels=3, size=107, classes=2)
+    x = data.batch(torch.arange(2))
+    torch.nn.functional.cross_entropy(model(x), data.labels).backward()
+    assert model.unit(0).scored_weights()[0].grad is not None
+    model.eval()
+    cache = build_cache(Split(model, 2).tail, ImageSource(data), memory_limit=1 << 30)
+    with torch.no_grad():
+        torch.testing.assert_close(Split(model, 2).head(cache.get(torch.arange(2)))[0], model(x))

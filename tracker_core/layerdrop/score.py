@@ -1,0 +1,138 @@
+"""Layer importance and the drop decision (thesis 5.3.1-5.3.2, eqs. 5.2-5.4).
+
+Pure functions over score vectors plus one accumulator of per-weight gradient sums.
+Where the thesis is vague we chose:
+
+- ``P_l`` of a layer whose gradients are all zero (denominator 0) is 1: it is not learning.
+- Eq. 5.3 standardises with the population standard deviation (ddof 0) over the conv
+  units still in the head; when that deviation is 0 (or only one unit is left) every
+  standardised score is 0, so eq. 5.4 finds no candidate and nothing is dropped.
+- Eq. 5.4 is applied literally: the candidates are ``l_z..l_t`` for the first ``t`` whose
+  score is positive and whose successor's is negative, even when some leading candidates
+  are negative. Algorithm 2 line 30 reads ``n* > 1`` while the text says the found
+  sub-sequence "includes at least one layer": we drop from one layer up.
+- The median rule (``M_c >= M_d``) passes trivially before the first drop (no ``M_d``).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Iterable, Sequence
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+
+
+def layer_score(sum_grad: Iterable[torch.Tensor], sum_abs_grad: Iterable[torch.Tensor]) -> float:
+    """Eq. 5.2: ``1 - sum_i |sum_j g_ij| / sum_i sum_j |g_ij|`` over a layer's weights.
+
+    ``sum_grad`` / ``sum_abs_grad`` hold, per weight tensor of the layer, the sums over the
+    epoch's iterations of the gradient and of its absolute value. 0 when every weight's
+    gradients agree in sign across the epoch, 1 when they cancel.
+    """
+    num = sum(float(s.abs().sum()) for s in sum_grad)
+    den = sum(float(a.sum()) for a in sum_abs_grad)
+    if den <= 0.0:
+        return 1.0
+    return min(max(1.0 - num / den, 0.0), 1.0)
+
+
+def standardise(scores: Sequence[float]) -> np.ndarray:
+    """Eq. 5.3: ``(P_l - mean) / std`` over the given layers (zeros when std is 0)."""
+    p = np.asarray(scores, dtype=np.float64)
+    if p.size == 0:
+        return p
+    sigma = float(p.std())
+    if sigma <= 1e-12:
+        return np.zeros_like(p)
+    return (p - p.mean()) / sigma
+
+
+def n_candidates(std_scores: Sequence[float] | np.ndarray) -> int:
+    """Eq. 5.4 as a count: ``t + 1`` for the first ``t`` with ``P'_t > 0 > P'_{t+1}``, else 0.
+
+    Indices are relative to the head's first conv unit ``l_z``; the head's last conv unit
+    can never be a candidate (it has no successor), which keeps at least one conv unit.
+    """
+    s = list(std_scores)
+    for t in range(len(s) - 1):
+        if s[t] > 0.0 and s[t + 1] < 0.0:
+            return t + 1
+    return 0
+
+
+def median_rule(candidate_scores: Sequence[float], dropped_scores: Sequence[float]) -> bool:
+    """``M_c >= M_d``: candidates' median against the already dropped layers' median.
+
+    ``dropped_scores`` are the standardised scores each dropped layer had when it was
+    dropped. No candidates: False. Nothing dropped yet: True.
+    """
+    if len(candidate_scores) == 0:
+        return False
+    if len(dropped_scores) == 0:
+        return True
+    return float(np.median(candidate_scores)) >= float(np.median(dropped_scores))
+
+
+@dataclass(frozen=True, slots=True)
+class DropDecision:
+    """What eq. 5.4 and the median rule said at the end of one epoch."""
+
+    scores: tuple[float, ...]  # P_l of the head's conv units, in order
+    standardised: tuple[float, ...]  # P'_l (eq. 5.3)
+    n_drop: int  # how many leading head conv units to drop (0: none)
+    median_candidates: float | None
+    median_dropped: float | None
+
+    @property
+    def dropped_scores(self) -> tuple[float, ...]:
+        """The standardised scores of the units this decision drops (kept as M_d input)."""
+        return self.standardised[: self.n_drop]
+
+
+def decide(scores: Sequence[float], dropped_scores: Sequence[float]) -> DropDecision:
+    """Algorithm 2 lines 25-30 for one epoch: standardise, find ``n*``, apply the median rule."""
+    std = standardise(scores)
+    n = n_candidates(std)
+    cand = [float(v) for v in std[:n]]
+    m_c = float(np.median(cand)) if cand else None
+    m_d = float(np.median(dropped_scores)) if len(dropped_scores) else None
+    n_drop = n if median_rule(cand, dropped_scores) else 0
+    return DropDecision(
+        scores=tuple(float(v) for v in scores),
+        standardised=tuple(float(v) for v in std),
+        n_drop=n_drop,
+        median_candidates=m_c,
+        median_dropped=m_d,
+    )
+
+
+class GradientStats:
+    """Per-weight sums of ``g`` and ``|g|`` over the iterations of one epoch, per layer.
+
+    ``layers`` maps a layer name to its weight tensors (the parameters whose ``.grad`` is
+    read after each backward pass). Sums live in buffers the size and dtype
+    of the weights: one extra pass over the weights per iteration.
+    """
+
+    def __init__(self, layers: dict[str, list[torch.Tensor]]) -> None:
+        self.layers = layers
+        self._sum = {n: [torch.zeros_like(p) for p in ps] for n, ps in layers.items()}
+        self._abs = {n: [torch.zeros_like(p) for p in ps] for n, ps in layers.items()}
+        self.iterations = 0
+
+    @torch.no_grad()
+    def update(self) -> None:
+        """Add the current ``.grad`` of every tracked weight (call after ``backward``)."""
+        for name, params in self.layers.items():
+            for p, s, a in zip(params, self._sum[name], self._abs[name], strict=True):
+                if p.grad is not None:
+                    s.add_(p.grad)
+                    a.add_(p.grad.abs())
+        self.iterations += 1
+
+    def score(self, name: str) -> float:
+        return layer_score(self._sum[name], self._abs[name])
+
+    def scores(self) -> dict[str, float]:
+        return {name: self.score(name) for name in self.layers}
