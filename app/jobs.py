@@ -31,11 +31,14 @@ import numpy as np
 from app.db import RunRecord, Store, VideoRecord
 from app.events import EventHub, frame_events, terminal_event
 from app.media import open_sequence
+from app.recording.recorder import FrameTap
+from app.recording.runs import LiveRecording, Recordings
 from app.settings import Settings
 from app.storage import DataDir
 from app.tracks import read_run_trace
 from tracker_core.boxes import Box
 from tracker_core.datasets import Sequence, write_otb_boxes
+from tracker_core.models import RANDOM
 from tracker_core.runner import create_tracker, trace_header, track_sequence
 from tracker_core.trace import FrameTrace, TraceHeader, TraceWriter
 from tracker_core.tracker import TIMRTracker
@@ -60,6 +63,7 @@ class RunManager:
         self._data = data
         self._hub = hub
         self._settings = settings
+        self.recordings = Recordings(data, store)  # each run's Rerun recording
         self._queue: queue.Queue[_Job | None] = queue.Queue()
         self._jobs: dict[str, _Job] = {}
         self._lock = threading.Lock()
@@ -169,8 +173,10 @@ class RunManager:
 
     def _track(self, run: RunRecord, job: _Job, video: VideoRecord) -> tuple[str, str | None]:
         """Track the run's frames; (final status, error)."""
-        weights = None
-        if run.weights != "default":
+        weights: Path | str | None = None  # None: the shipped model
+        if run.weights == RANDOM:
+            weights = RANDOM
+        elif run.weights != "default":
             weights = self._data.weights_path(run.weights)
             if weights is None:
                 return "failed", f"weights {run.weights!r} are no longer in the weights folder"
@@ -181,17 +187,28 @@ class RunManager:
             boxes: list[tuple[float, float, float, float]] = []
             start, box = run.start_frame, Box.from_xywh(*run.box)
             writer: TraceWriter | None = None
+            earlier: list[FrameTrace] = []  # the frames a resume keeps
             if job.resume_from is not None:
                 header, frames = read_run_trace(trace)
                 last = [f for f in frames if f.index == job.resume_from]
                 if header is not None and last:
                     start, box = job.resume_from, Box.from_array(last[0].box)
-                    writer = _rewrite(trace, header, [f for f in frames if f.index < start])
-                    boxes = [f.box_xywh() for f in frames if f.index < start]
+                    earlier = [f for f in frames if f.index < start]
+                    writer = _rewrite(trace, header, earlier)
+                    boxes = [f.box_xywh() for f in earlier]
             if writer is None:
                 header = trace_header(setup, source=f"video:{video.id}", start_frame=start)
                 writer = TraceWriter(trace, header)
-            completed = self._loop(run, job, setup.tracker, sequence, box, start, writer, boxes)
+            assert header is not None
+            tapped, tap = FrameTap.wrap(sequence)  # the recorder sees the tracker's pixels
+            recording = self.recordings.start_live(run, header, sequence, earlier)
+            try:
+                completed = self._loop(
+                    run, job, setup.tracker, tapped, box, start, writer, boxes, recording, tap
+                )
+            finally:
+                if recording is not None:
+                    recording.finish()  # after the trace is closed: fresh for it
         finally:
             close = getattr(sequence.source, "close", None)
             if close is not None:
@@ -213,6 +230,8 @@ class RunManager:
         start: int,
         writer: TraceWriter,
         boxes: list[tuple[float, float, float, float]],
+        recording: LiveRecording | None = None,
+        tap: FrameTap | None = None,
     ) -> bool:
         """The per-frame loop; True when every frame was tracked."""
         end = run.end_frame
@@ -220,7 +239,9 @@ class RunManager:
         tracked = 0
         with writer:
             for ft in track_sequence(tracker, sequence, box, start, end - start):
-                writer.write(ft)
+                writer.write(ft)  # the trace first: it is the source of truth
+                if recording is not None:
+                    recording.log(ft, None if tap is None else tap.image(ft.index))
                 boxes.append(ft.box_xywh())
                 now = time.perf_counter()
                 if t_tracking is None:

@@ -22,12 +22,13 @@ from fastapi.staticfiles import StaticFiles
 
 from app import __version__
 from app.db import Store, VideoRecord
+from app.debugger.model import save_groundtruth
 from app.deps import Services
 from app.errors import install_handlers
 from app.events import EventHub
 from app.jobs import RunManager
 from app.media import FrameServer, open_video_checked
-from app.routers import health, runs, videos
+from app.routers import health, recording, runs, videos
 from app.security import GuardMiddleware
 from app.settings import Settings, get_settings
 from app.storage import DataDir, new_id
@@ -61,6 +62,7 @@ def seed_demo(services: Services) -> VideoRecord | None:
     folder.mkdir(parents=True)
     path = folder / "source.mp4"
     write_video(synthetic.frames, path, fps=30.0)
+    save_groundtruth(folder, synthetic.groundtruth)  # the debugger shows it, with IoU
     seq = open_video_checked(path, settings)
     record = VideoRecord(
         id=video_id,
@@ -104,9 +106,17 @@ async def _lifespan(app: FastAPI) -> AsyncIterator[None]:
         torch.set_num_threads(settings.torch_threads)
     await run_in_threadpool(_recover, services)
     services.runs.start()
+    app.state.debugger = None
+    if settings.viser_port:
+        from app.debugger.server import start_debugger  # imports viser: only when wanted
+
+        app.state.debugger = start_debugger(services, asyncio.get_running_loop())
     try:
         yield
     finally:
+        if app.state.debugger is not None:
+            await run_in_threadpool(app.state.debugger.stop)
+            app.state.debugger, services.viser_url = None, None
         services.hub.end_streams()
         # The store stays open: a restarted lifespan (or a late worker) still uses it.
         await run_in_threadpool(services.runs.stop)
@@ -143,6 +153,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     app.include_router(health.router)
     app.include_router(videos.router)
     app.include_router(runs.router)
+    app.include_router(recording.router)  # .rrd downloads, /rerun/ viewer, run pages
     _mount_static(app, settings)
     return app
 

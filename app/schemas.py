@@ -62,7 +62,9 @@ class RunCreate(_Strict):
     mode: Literal["mt", "st"] = "mt"
     seed: Seed = 0
     weights: Annotated[str, Field(max_length=64)] | None = Field(
-        None, description='"default" (or null), or the file name of a checkpoint in DATA/weights'
+        None,
+        description='"default" (or null: the shipped model), "random" (no offline training), '
+        "or the file name of a checkpoint in DATA/weights",
     )
     max_frames: Annotated[int, Field(ge=1, le=10_000_000)] | None = Field(
         None, description="track at most this many frames (the start frame included)"

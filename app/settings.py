@@ -42,6 +42,17 @@ def default_static_dir() -> Path:
     return checkout if checkout.is_dir() else Path.cwd() / "static"
 
 
+def default_viser_port() -> int:
+    """``$TIMR_VISER_PORT``, else 8080: the viser debugger's port (0 turns it off; a busy
+    port makes viser take the next free one, reported by ``/api/health``)."""
+    value = os.environ.get("TIMR_VISER_PORT", "").strip()
+    if not value:
+        return 8080
+    if not value.isdigit() or int(value) > 65535:
+        raise ValueError(f"TIMR_VISER_PORT must be a port number (0 = off), got {value!r}")
+    return int(value)
+
+
 def is_loopback(host: str) -> bool:
     if host == "localhost":
         return True
@@ -86,6 +97,7 @@ class Settings:
     shutdown_grace_seconds: float = 10.0
     static_dir: Path = field(default_factory=default_static_dir)
     allowed_hosts: tuple[str, ...] = LOOPBACK_NAMES
+    viser_port: int = field(default_factory=default_viser_port)  # the debugger; 0: off
 
     def __post_init__(self) -> None:
         if self.concurrency < 1:

@@ -5,6 +5,9 @@
     DATA/videos/<id>/frames/      an uploaded image sequence, renamed 000000.<ext>, ...
     DATA/runs/<id>/trace.jsonl    a run's trace (tracker_core.trace)
     DATA/runs/<id>/boxes.txt      its boxes, OTB text format (written when it ends)
+    DATA/runs/<id>/recording.rrd  its Rerun recording (+ .partial.rrd live, .json freshness;
+                                  app.recording.runs)
+    DATA/cache/                   derived files, e.g. Rerun's web viewer (app.recording.viewer)
     DATA/tmp/                     uploads in progress (emptied at start-up)
     DATA/weights/<name>           checkpoints a run may name in ``weights``
 
@@ -70,6 +73,10 @@ class DataDir:
 
     def boxes_path(self, run_id: str) -> Path:
         return self.run_dir(run_id) / "boxes.txt"
+
+    def recording_path(self, run_id: str) -> Path:
+        """The run's Rerun recording (removed with the run's folder)."""
+        return self.run_dir(run_id) / "recording.rrd"
 
     def upload_path(self, upload_id: str) -> Path:
         return self.tmp / f"{check_id(upload_id)}.part"

@@ -387,6 +387,11 @@ async function init() {
   try {
     const h = await api("GET", "/api/health");
     $("health").textContent = `v${h.version}`;
+    if (h.viser_url) { // the viser debugger, on its own port
+      $("debugger-link").href = h.viser_url;
+      $("debugger-link").hidden = false;
+      $("debugger-sep").hidden = false;
+    }
   } catch (err) { $("health").textContent = err.message; }
   await refreshVideos();
   await refreshRuns();

@@ -1,7 +1,7 @@
 """``timr``: the command line.
 
     timr track SOURCE [--box x,y,w,h] [--start-frame N] [--mode mt|st] [--weights FILE]
-               [--seed S] [--max-frames N] --out DIR
+               [--seed S] [--max-frames N] --out DIR [--rrd FILE]
     timr eval --root DIR [--root DIR ...] [--trackers timr-mt,timr-st,csrt,kcf] [--seeds N]
               [--jobs N] [--ray ADDRESS|auto] [--max-frames N] [--weights FILE]
               [--nano-dir DIR] [--protocol otb|vot|both] --out DIR
@@ -10,7 +10,8 @@ SOURCE is a sequence folder (OTB, UAV123, TC-128, VOT layouts), a video file, or
 (the built-in synthetic sequence). ``--box`` is in 0-based pixels (top-left x, y and size,
 as drawn on the image); without it the source's ground truth on the start frame is used.
 Writes ``boxes.txt`` (OTB text format: 1-based x,y,w,h, one line per frame from the start
-frame), ``trace.jsonl`` (tracker_core.trace) and ``summary.json``.
+frame), ``trace.jsonl`` (tracker_core.trace) and ``summary.json``; with ``--rrd FILE`` also
+a Rerun recording of the run (the app's adapter, app.recording, imported only then).
 
 ``eval`` benchmarks trackers (tracker_core.peers: timr-mt, timr-st, csrt, kcf, mil, nano)
 on every sequence under the roots (tracker_core.evaluation): per-run results in
@@ -21,12 +22,14 @@ Reruns skip the runs already done.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import logging
 import sys
 import time
 from collections.abc import Sequence as Seq
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 from tqdm import tqdm
@@ -37,7 +40,8 @@ from tracker_core.evaluation import PROTOCOLS, EvalConfig, format_table, run_eva
 from tracker_core.peers import PEERS
 from tracker_core.runner import boxes_xywh, create_tracker, trace_header, track_sequence
 from tracker_core.synthetic import SyntheticConfig, make_sequence
-from tracker_core.trace import FrameTrace, TraceWriter
+from tracker_core.trace import FrameTrace, TraceHeader, TraceWriter
+from tracker_core.training.cli import add_parser as add_train_parser
 
 log = logging.getLogger("timr")
 
@@ -120,12 +124,17 @@ def cmd_track(args: argparse.Namespace) -> int:
     n = len(seq) - args.start_frame
     if args.max_frames is not None:
         n = min(n, args.max_frames)
+    recording = _open_recording(args.rrd, header, seq) if args.rrd is not None else None
+    if recording is not None:
+        seq = recording.sequence  # the same frames, shown to the recorder as they are read
     bar = tqdm(total=n, unit="frame", desc=f"{seq.name} [{args.mode}]", disable=args.quiet)
     t_track = 0.0
-    with TraceWriter(out / "trace.jsonl", header) as writer:
+    with TraceWriter(out / "trace.jsonl", header) as writer, recording or contextlib.nullcontext():
         for ft in track_sequence(setup.tracker, seq, box, args.start_frame, args.max_frames):
             frames.append(ft)
             writer.write(ft)
+            if recording is not None:
+                recording.log(ft)
             if len(frames) > 1:
                 t_track += ft.timings.total
             bar.update(1)
@@ -144,7 +153,16 @@ def cmd_track(args: argparse.Namespace) -> int:
         line += f", AUC {summary['auc']:.3f}, mean IoU {summary['mean_iou']:.3f}"
     print(line)
     print(f"wrote {out / 'boxes.txt'}, {out / 'trace.jsonl'}, {out / 'summary.json'}")
+    if args.rrd is not None:
+        print(f"wrote {args.rrd} (Rerun recording)")
     return 0
+
+
+def _open_recording(path: Path, header: TraceHeader, seq: Sequence) -> Any:
+    """`--rrd FILE`: Rerun lives in the app layer, imported only here (as `serve` is)."""
+    from app.recording.recorder import SequenceRecording
+
+    return SequenceRecording(path, header, seq)
 
 
 def parse_trackers(text: str) -> tuple[str, ...]:
@@ -214,7 +232,12 @@ def _add_eval(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     ev.add_argument(
         "--max-frames", type=int, default=None, help="frames per sequence from the start"
     )
-    ev.add_argument("--weights", type=Path, default=None, help="TIMR checkpoint (.pt)")
+    ev.add_argument(
+        "--weights",
+        type=Path,
+        default=None,
+        help="TIMR checkpoint (.pt), or 'random' (no offline training); default: shipped model",
+    )
     ev.add_argument("--nano-dir", type=Path, default=None, help="NanoTrack ONNX files")
     ev.add_argument("--protocol", choices=tuple(PROTOCOLS), default="otb")
     ev.add_argument("--out", type=Path, required=True)
@@ -246,13 +269,25 @@ def build_parser() -> argparse.ArgumentParser:
     )
     track.add_argument("--start-frame", type=int, default=0)
     track.add_argument("--mode", choices=("mt", "st"), default="mt")
-    track.add_argument("--weights", type=Path, default=None, help="checkpoint (.pt)")
+    track.add_argument(
+        "--weights",
+        type=Path,
+        default=None,
+        help="checkpoint (.pt), or 'random'; default: the shipped model",
+    )
     track.add_argument("--seed", type=int, default=0)
     track.add_argument("--max-frames", type=int, default=None)
     track.add_argument("--out", type=Path, required=True)
+    track.add_argument(
+        "--rrd", type=Path, default=None, help="also write a Rerun recording (.rrd) to FILE"
+    )
     track.add_argument("--quiet", action="store_true", help="no progress bar")
     track.set_defaults(func=cmd_track)
     _add_eval(sub)
+    add_train_parser(sub)
+    from tracker_core.layerdrop.cli import add_parser as add_fasttrain
+
+    add_fasttrain(sub)
     return parser
 
 

@@ -1,10 +1,15 @@
 """Where networks come from: a checkpoint file, the shipped model, or a random backbone.
 
-Until an offline-trained model ships (``tracker_core/weights/timr_default.pt``), the
-default is a *random frozen backbone*: seeded Kaiming weights, each conv rescaled to
-unit-variance output on crops of synthetic frames. NOTES-cpu measured that this, with
-online adaptation, is a strong baseline on this CPU; it is also fully reproducible from
-the seed alone, so nothing has to be downloaded.
+* The shipped model, ``tracker_core/weights/timr_default.pt`` (fp16, ~9 MB, its model card
+  beside it), is the default whenever it exists: conv4-fc5 offline-trained by
+  ``timr train`` (tracker_core.training) on ``data/train`` only, over the random frozen
+  conv1-conv3 below.
+* ``"random"``: the *random frozen backbone*, seeded Kaiming weights with each conv
+  rescaled to unit-variance output on crops of synthetic frames. NOTES-cpu measured that
+  this, with online adaptation, is a strong baseline on this CPU; it is fully
+  reproducible from the seed alone, and it is the "no offline training" row of every
+  results table.
+* Any other value is a checkpoint path (``tracker_core.network.save_checkpoint``).
 """
 
 from __future__ import annotations

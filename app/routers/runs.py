@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 import time
-from collections.abc import Iterator
+from collections.abc import Iterator, Sequence
 from typing import Annotated, Any, Literal
 
 from fastapi import APIRouter, Header, Path, Query, Response
@@ -18,6 +18,7 @@ from app.schemas import AnnotationIn, BoxesOut, RunCreate, RunOut
 from app.storage import ID_PATTERN, new_id
 from app.tracks import otb_text, read_run_trace, traced_boxes
 from app.validation import check_box, check_frame, require_run, require_video
+from tracker_core.models import RANDOM
 
 router = APIRouter(prefix="/api/runs", tags=["runs"])
 
@@ -35,6 +36,8 @@ MAX_QUEUED = 100
 def _weights(services: Services, name: str | None) -> str:
     if name is None or name == "default":
         return "default"
+    if name == RANDOM:  # the random backbone: the no-offline-training baseline
+        return RANDOM
     if services.data.weights_path(name) is None:
         raise ApiError(422, f"unknown weights {name!r}: put checkpoints in DATA/weights")
     return name
@@ -83,23 +86,40 @@ def _queue_run(
 @router.post("", status_code=201, response_model=RunOut, responses=_ERRORS)
 async def create_run(body: RunCreate, services: ServicesDep) -> RunOut:
     """Queue a tracking run on a video, initialised with ``box`` on ``start_frame``."""
-    video = require_video(services, body.video_id)
-    check_frame(body.start_frame, video, "start_frame")
-    box = check_box(body.box, video)
-    total = video.frames - body.start_frame
-    if body.max_frames is not None:
-        total = min(total, body.max_frames)
-    run = _queue_run(
+    run = start_run(
         services,
-        video,
+        body.video_id,
+        body.box,
         body.start_frame,
-        box,
         body.mode,
         body.seed,
-        _weights(services, body.weights),
-        total,
+        body.weights,
+        body.max_frames,
     )
     return RunOut.from_record(run)
+
+
+def start_run(
+    services: Services,
+    video_id: str,
+    box: Sequence[float],
+    start_frame: int = 0,
+    mode: Literal["mt", "st"] = "mt",
+    seed: int = 0,
+    weights: str | None = None,
+    max_frames: int | None = None,
+) -> RunRecord:
+    """Validate and queue a run (``POST /api/runs``; the viser debugger calls it too).
+    Call on the event loop; raises :class:`ApiError` for bad input."""
+    video = require_video(services, video_id)
+    check_frame(start_frame, video, "start_frame")
+    checked = check_box(box, video)
+    total = video.frames - start_frame
+    if max_frames is not None:
+        total = min(total, max_frames)
+    return _queue_run(
+        services, video, start_frame, checked, mode, seed, _weights(services, weights), total
+    )
 
 
 @router.get("", response_model=list[RunOut])
@@ -193,18 +213,23 @@ async def correct_run(run_id: RunId, body: AnnotationIn, services: ServicesDep) 
     """Store ``box`` as a user keyframe on ``frame`` and start a new run there (same mode,
     seed, weights), re-initialised on that box. It tracks to the end of the corrected run's
     range, or to the end of the video when the frame lies past it."""
+    return RunOut.from_record(correct(services, run_id, body.frame, body.box))
+
+
+def correct(services: Services, run_id: str, frame: int, box: Sequence[float]) -> RunRecord:
+    """The correction workflow (``POST /api/runs/{id}/correct``; the viser debugger calls it
+    too): keyframe ``box`` on ``frame``, then a new run from there. On the event loop."""
     run = require_run(services, run_id)
     video = require_video(services, run.video_id)
-    check_frame(body.frame, video)
-    box = check_box(body.box, video)
+    check_frame(frame, video)
+    checked = check_box(box, video)
     weights = _weights(services, run.weights)
-    keyframe = AnnotationRecord(video.id, body.frame, box, time.time())
+    keyframe = AnnotationRecord(video.id, frame, checked, time.time())
     services.store.put_annotation(keyframe)
-    end = run.end_frame if body.frame < run.end_frame else video.frames
-    new = _queue_run(
-        services, video, body.frame, box, run.mode, run.seed, weights, end - body.frame, run.id
+    end = run.end_frame if frame < run.end_frame else video.frames
+    return _queue_run(
+        services, video, frame, checked, run.mode, run.seed, weights, end - frame, run.id
     )
-    return RunOut.from_record(new)
 
 
 @router.get(

@@ -85,6 +85,7 @@ def app_settings(data_dir: Path, **overrides: Any) -> Settings:
         seed_demo=False,
         heartbeat_seconds=1.0,
         shutdown_grace_seconds=30.0,
+        viser_port=0,  # no debugger unless a test asks for one (its own port)
     )
     return replace(base, **overrides)
 

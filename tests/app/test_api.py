@@ -268,3 +268,13 @@ def test_landing_page_and_docs(client):
     assert client.get("/docs").status_code == 200
     paths = client.get("/openapi.json").json()["paths"]
     assert "/api/runs/{run_id}/events" in paths and "/api/videos" in paths
+
+
+def test_random_weights_run_uses_the_random_backbone(client, video, media):
+    body = {"video_id": video["id"], "box": media["box12"], "weights": "random", "max_frames": 2}
+    r = client.post("/api/runs", json=body)
+    assert r.status_code == 201, r.text
+    run = wait_for(client, r.json()["id"], {"done"}, timeout=300.0)
+    assert run["weights"] == "random"
+    first = json.loads(client.get(f"/api/runs/{run['id']}/trace").text.splitlines()[0])
+    assert first["header"]["model"]["meta"]["kind"] == "random-backbone"

@@ -1,0 +1,275 @@
+"""The debugger's pure parts (geometry, trace reading, failures, iterations) and its
+start-up wiring, without a browser. ``crafted_frames`` is shared with the browser tests."""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+
+import numpy as np
+import pytest
+
+from app.debugger.geometry import (
+    FrameGeometry,
+    cxcywh_to_xywh_array,
+    iou_xywh,
+    score_colors,
+    segment_colors,
+)
+from app.debugger.model import (
+    FailureCriteria,
+    LiveTrace,
+    find_failures,
+    iteration_view,
+    load_groundtruth,
+    probability_html,
+)
+from app.settings import Settings, default_viser_port
+from tests.app.helpers import running_app
+from tracker_core.trace import (
+    FrameTrace,
+    IterationTrace,
+    RedetectionTrace,
+    TraceHeader,
+    TraceWriter,
+    write_trace,
+)
+
+MT_ACTIONS = (("left", "right", "none"), ("up", "down", "none"), ("enlarge", "reduce", "none"))
+HEADER = TraceHeader(
+    mode="mt",
+    action_names=MT_ACTIONS,
+    group_names=("horizontal", "vertical", "scale"),
+    params={"confidence_threshold": 0.5},
+    model={},
+    seed=0,
+)
+
+
+def _cxcywh(x: float, y: float, w: float, h: float) -> np.ndarray:
+    return np.array([x + w / 2, y + h / 2, w, h], dtype=np.float64)
+
+
+def crafted_frames(
+    n: int = 12, low: int = 6, jump: int = 9, start: tuple[float, ...] = (20, 20, 30, 40)
+) -> list[FrameTrace]:
+    """A hand-made MT trace for a 160x120 clip: frame 0 initialises; every other frame has
+    3 iterations that each move the box 2 px right and 1 px down; frame ``low`` fails with
+    a 16-candidate re-detection; the box jumps 30 px at frame ``jump``."""
+    x, y, w, h = start
+    probs = np.array([[0.1, 0.8, 0.1], [0.2, 0.7, 0.1], [0.1, 0.1, 0.8]], dtype=np.float32)
+    frames = []
+    for i in range(n):
+        if i == jump:
+            x += 30.0
+        its = []
+        box = _cxcywh(x, y, w, h)
+        if i > 0:
+            for _ in range(3):
+                out = box + np.array([2.0, 1.0, 0.0, 0.0])
+                its.append(IterationTrace(box, probs, (1, 1, 2), out, 0.9))
+                box = out
+        red = None
+        conf = 0.9
+        if i == low:
+            conf = 0.2
+            rng = np.random.default_rng(i)
+            cands = box[None, :] + rng.normal(0, 6, (16, 4)) * np.array([1, 1, 0.2, 0.2])
+            scores = np.linspace(0.05, 0.45, 16).astype(np.float32)
+            red = RedetectionTrace(cands, scores, 15, 1.0)
+        frames.append(
+            FrameTrace(
+                index=i,
+                start_box=_cxcywh(x, y, w, h),
+                iterations=tuple(its),
+                box=box,
+                confidence=conf,
+                failed=i == low,
+                redetection=red,
+            )
+        )
+        x, y = float(box[0] - w / 2), float(box[1] - h / 2)
+    return frames
+
+
+# --------------------------------------------------------------------------- geometry
+
+
+@pytest.mark.parametrize("u, v", [(0, 0), (160, 120), (12.25, 99.5), (80, 60)])
+def test_pixel_scene_round_trip(u, v):
+    g = FrameGeometry(160, 120)
+    assert g.to_pixel(*g.to_scene(u, v)) == pytest.approx((u, v))
+    assert g.to_scene(80, 60) == (0.0, 0.0)  # the image node's centre
+
+
+@pytest.mark.parametrize(
+    "p0, p1, expected",
+    [
+        ((10, 20), (50, 80), (10, 20, 40, 60)),
+        ((50, 80), (10, 20), (10, 20, 40, 60)),  # dragged up-left
+        ((-10, -5), (30, 40), (0, 0, 30, 40)),  # clipped to the frame
+        ((150, 100), (400, 300), (150, 100, 10, 20)),
+    ],
+)
+def test_box_from_drag(p0, p1, expected):
+    g = FrameGeometry(160, 120)
+    start = (*g.to_scene(*p0), 0.0)
+    end = (*g.to_scene(*p1), 0.0)
+    assert g.box_from_drag(start, end) == pytest.approx(expected)
+
+
+def test_tiny_drag_is_no_box():
+    g = FrameGeometry(160, 120)
+    assert g.box_from_drag((0, 0, 0), (1.0, 30.0, 0)) is None
+
+
+def test_outline_segments():
+    g = FrameGeometry(100, 50)
+    seg = g.outline(np.array([[10, 5, 20, 10], [0, 0, 100, 50]]))
+    assert seg.shape == (8, 2, 3)
+    first = seg[:4]
+    xs, ys = first[..., 0] + 50, first[..., 1] + 25
+    assert (xs.min(), xs.max(), ys.min(), ys.max()) == (10, 30, 5, 15)
+    assert np.all(seg[..., 2] < 0)  # in front of the image, towards the camera
+    assert np.allclose(first[:, 1], np.roll(first[:, 0], -1, axis=0))  # a closed loop
+
+
+def test_camera_distance_fits_both_sides():
+    g = FrameGeometry(640, 480)
+    fov = math.radians(20)
+    tall = g.camera_distance(0.5, fov, margin=1.0)  # a narrow canvas: width decides
+    wide = g.camera_distance(3.0, fov, margin=1.0)  # a wide canvas: height decides
+    assert wide == pytest.approx(240 / math.tan(fov / 2))
+    assert tall == pytest.approx(320 / (math.tan(fov / 2) * 0.5))
+
+
+def test_iou_and_colours():
+    assert iou_xywh((0, 0, 10, 10), (0, 0, 10, 10)) == 1.0
+    assert iou_xywh((0, 0, 10, 10), (5, 0, 10, 10)) == pytest.approx(50 / 150)
+    assert iou_xywh((0, 0, 10, 10), (20, 0, 10, 10)) == 0.0
+    assert iou_xywh((0, 0, 10, 10), (np.nan, 0, 10, 10)) == 0.0
+    c = score_colors(np.array([0.0, 0.5, 1.0, np.nan]))
+    assert c.dtype == np.uint8 and c.shape == (4, 3)
+    assert c[0, 2] > c[0, 0] and c[2, 0] > c[2, 2]  # blue low, red high
+    assert segment_colors(c).shape == (16, 2, 3)
+    assert np.allclose(cxcywh_to_xywh_array(np.array([[10, 20, 4, 6]])), [[8, 17, 4, 6]])
+
+
+# --------------------------------------------------------------------------- trace
+
+
+def test_live_trace_reads_growth_and_rewrites(tmp_path):
+    path = tmp_path / "trace.jsonl"
+    frames = crafted_frames(6)
+    live = LiveTrace(path)
+    assert not live.refresh() and live.frames == {}
+    writer = TraceWriter(path, HEADER)
+    writer.write(frames[0])
+    assert live.refresh() and live.indices == [0] and live.threshold == 0.5
+    with path.open("a") as fh:  # half a line: left for the next poll
+        line = json.dumps(frames[1].to_json())
+        fh.write(line[:20])
+    assert not live.refresh() and live.indices == [0]
+    with path.open("a") as fh:
+        fh.write(line[20:] + "\n")
+    assert live.refresh() and live.indices == [0, 1]
+    writer.close()
+    # A resume swaps in a rewritten file: start over.
+    tmp = tmp_path / "new.jsonl"
+    write_trace(tmp, HEADER, frames[:1] + frames[2:4])
+    os.replace(tmp, path)
+    assert live.refresh() and live.indices == [0, 2, 3]
+    np.testing.assert_array_equal(live.frames[3].box, frames[3].box)
+
+
+def test_failures_of_crafted_trace():
+    frames = {f.index: f for f in crafted_frames()}
+    failures = find_failures(frames, 0.5)
+    by_frame = {f.frame: f.reasons for f in failures}
+    assert by_frame[6] == ("low confidence", "re-detection")
+    assert "box jump" in by_frame[9]
+    assert set(by_frame) == {6, 9}
+    assert failures[0].label == "frame 6: low confidence, re-detection (q=0.20)"
+
+
+def test_iou_collapse_needs_ground_truth():
+    frames = {f.index: f for f in crafted_frames(jump=99)}
+    gt = np.array([list(f.box_xywh()) for f in frames.values()])
+    gt[8:] += [60, 0, 0, 0]  # the tracker "stays behind" from frame 8 on
+    failures = find_failures(frames, 0.5, gt)
+    collapses = [f.frame for f in failures if "IoU collapse" in f.reasons]
+    assert collapses == [8]  # the onset only
+    assert find_failures(frames, 0.5, gt, FailureCriteria(iou_floor=0.0)) == [
+        f for f in failures if f.frame == 6
+    ]
+
+
+def test_iteration_view_and_table():
+    ft = crafted_frames()[2]
+    view = iteration_view(HEADER, ft, 1)
+    assert view is not None and view.count == 3 and view.index == 1
+    assert view.box_out == pytest.approx(tuple(ft.iterations[1].box_out[:2] - (15, 20)) + (30, 40))
+    assert view.chosen_names == ("right", "down", "none")
+    assert iteration_view(HEADER, ft, 99).index == 2  # clamped
+    assert iteration_view(HEADER, crafted_frames()[0], 0) is None  # initialisation frame
+    html = probability_html(view)
+    assert "data-iteration='1'" in html and html.count("font-weight:700") == 3 * 2
+    assert "0.80" in html and "none" in probability_html(None)
+
+
+def test_groundtruth_file(tmp_path):
+    assert load_groundtruth(tmp_path, 3) is None
+    (tmp_path / "groundtruth.txt").write_text("1,2,3,4\nnan,nan,nan,nan\n5\t6 7 8\n9,9,9\n")
+    gt = load_groundtruth(tmp_path, 5)
+    assert gt.shape == (5, 4)
+    assert gt[0].tolist() == [1, 2, 3, 4] and gt[2].tolist() == [5, 6, 7, 8]
+    assert np.isnan(gt[1]).all() and np.isnan(gt[3]).all() and np.isnan(gt[4]).all()
+
+
+# --------------------------------------------------------------------------- wiring
+
+
+def test_viser_port_setting(monkeypatch):
+    monkeypatch.delenv("TIMR_VISER_PORT", raising=False)
+    assert default_viser_port() == 8080  # on by default for a real server
+    monkeypatch.setenv("TIMR_VISER_PORT", "0")
+    assert default_viser_port() == 0 and Settings().viser_port == 0
+    monkeypatch.setenv("TIMR_VISER_PORT", "8123")
+    assert Settings().viser_port == 8123
+
+
+def test_debugger_off_reports_no_url(tmp_path):
+    with running_app(tmp_path, viser_port=0) as client:
+        assert client.get("/api/health").json()["viser_url"] is None
+        assert client.app.state.debugger is None
+
+
+def test_debugger_starts_and_stops_with_the_app(tmp_path, free_port):
+    with running_app(tmp_path, viser_port=free_port) as client:
+        url = client.get("/api/health").json()["viser_url"]
+        debugger = client.app.state.debugger
+        assert url == f"http://127.0.0.1:{debugger.port}/"
+        import urllib.request
+
+        with urllib.request.urlopen(url, timeout=10) as resp:  # viser's own page
+            assert resp.status == 200 and b"<html" in resp.read().lower()
+    assert client.app.state.debugger is None
+
+
+def test_debugger_binds_loopback_when_the_backend_is_public(tmp_path, free_port):
+    settings = dict(host="0.0.0.0", token="a-long-test-token", viser_port=free_port)
+    with running_app(tmp_path, **settings) as client:
+        headers = {"Authorization": "Bearer a-long-test-token"}
+        url = client.get("/api/health", headers=headers).json()["viser_url"]
+        assert url.startswith("http://127.0.0.1:")
+        assert client.app.state.debugger.host == "127.0.0.1"
+
+
+@pytest.fixture
+def free_port() -> int:
+    import socket
+
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
