@@ -35,17 +35,8 @@ from fastapi.testclient import TestClient  # noqa: E402
 from app.main import create_app  # noqa: E402
 from app.settings import Settings  # noqa: E402
 from tests.app.helpers import FAST  # noqa: E402
+from tests.browser import CHROMIUM, FLAGS  # noqa: E402
 
-CHROMIUM = "/usr/bin/chromium"
-FLAGS = [
-    "--headless",
-    "--no-sandbox",
-    "--disable-gpu",
-    "--disable-background-networking",
-    "--disable-component-update",
-    "--disable-sync",
-    "--no-first-run",
-]
 WATCH = """
 () => {
   window.__lat = { down: [], shown: [], painted: [] };
@@ -159,7 +150,7 @@ def main() -> int:
         )
         debugger = client.app.state.debugger
         with sync_playwright() as pw:
-            browser = pw.chromium.launch(executable_path=CHROMIUM, args=FLAGS)
+            browser = pw.chromium.launch(executable_path=str(CHROMIUM), args=FLAGS)
             page = browser.new_page(viewport={"width": 1280, "height": 800})
             page.goto(debugger.url)
             page.get_by_text(f"frame 0 / {video['frames'] - 1}").wait_for(timeout=60_000)

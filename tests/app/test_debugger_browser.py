@@ -28,25 +28,16 @@ from app.debugger.model import GROUNDTRUTH_FILE
 from app.storage import new_id
 from tests.app.helpers import running_app, synthetic, upload, video_bytes
 from tests.app.test_debugger_units import HEADER, crafted_frames
+from tests.browser import CHROMIUM, FLAGS, MISSING
 from tracker_core.trace import write_trace
 
-CHROMIUM = Path("/usr/bin/chromium")
 ARTIFACTS = Path(__file__).resolve().parents[2] / "out" / "test-artifacts" / "debugger"
-FLAGS = [
-    "--headless",
-    "--no-sandbox",
-    "--disable-gpu",
-    "--disable-background-networking",
-    "--disable-component-update",
-    "--disable-sync",
-    "--no-first-run",
-]
 N_FRAMES = 12
 RUN_FRAMES = 4  # frames the browser-started run tracks
 
 sync_api = pytest.importorskip("playwright.sync_api", reason="playwright is not installed")
 if not CHROMIUM.exists():
-    pytest.skip(f"no Chromium at {CHROMIUM} (apt-get install chromium)", allow_module_level=True)
+    pytest.skip(MISSING, allow_module_level=True)
 
 
 def wait_until(predicate: Callable[[], Any], timeout: float = 20.0, what: str = "") -> Any:

@@ -11,7 +11,6 @@ screenshot goes to ``$TIMR_TEST_ARTIFACTS`` (default ``out/test-artifacts/``).
 
 from __future__ import annotations
 
-import dataclasses
 import os
 import shutil
 import threading
@@ -24,27 +23,10 @@ import pytest
 import uvicorn
 
 from app.main import create_app
-from app.settings import Settings
 from tests.app.helpers import app_settings
+from tests.browser import CHROMIUM, FLAGS, MISSING
 
-CHROMIUM = Path("/usr/bin/chromium")
 ARTIFACTS = Path(os.environ.get("TIMR_TEST_ARTIFACTS", "out/test-artifacts"))
-CHROMIUM_FLAGS = [
-    "--headless",
-    "--no-sandbox",
-    "--disable-gpu",
-    "--disable-background-networking",
-    "--disable-component-update",
-    "--disable-sync",
-    "--no-first-run",
-]
-
-
-def _settings(data_dir: Path) -> Settings:
-    extra = (
-        {"viser_port": 0} if "viser_port" in {f.name for f in dataclasses.fields(Settings)} else {}
-    )
-    return app_settings(data_dir, **extra)
 
 
 @pytest.fixture(scope="module")
@@ -52,7 +34,7 @@ def server(tmp_path_factory, media) -> Iterator[tuple[str, str]]:
     """(base URL, id of a finished 4-frame run)."""
     data_dir = tmp_path_factory.mktemp("viewer-data")
     config = uvicorn.Config(
-        create_app(_settings(data_dir)), host="127.0.0.1", port=0, log_level="warning"
+        create_app(app_settings(data_dir)), host="127.0.0.1", port=0, log_level="warning"
     )
     srv = uvicorn.Server(config)
     thread = threading.Thread(target=srv.run, daemon=True)
@@ -121,7 +103,7 @@ def test_page_embeds_the_viewer_on_the_runs_recording(server):
 
 def _playwright():
     if not CHROMIUM.is_file():
-        pytest.skip(f"{CHROMIUM} is missing (apt-get install chromium)")
+        pytest.skip(MISSING)
     try:
         from playwright.sync_api import sync_playwright
     except ImportError:
@@ -144,7 +126,7 @@ def test_chromium_shows_the_run_in_the_embedded_viewer(server, tmp_path):
         browser = p.chromium.launch_persistent_context(
             str(tmp_path / "profile"),  # a fresh profile
             executable_path=str(CHROMIUM),
-            args=CHROMIUM_FLAGS,
+            args=FLAGS,
             viewport={"width": 1400, "height": 860},
         )
         try:
