@@ -214,12 +214,16 @@ def test_interrupted_training_resumes_to_the_same_weights(root, tmp_path, monkey
         torch.testing.assert_close(resumed[key], value, rtol=0, atol=0, msg=key)
 
 
-def test_resume_with_another_config_is_refused(root, tmp_path):
+def test_resume_with_another_config_is_refused_but_a_longer_schedule_continues(root, tmp_path):
     out = tmp_path / "m.pt"
     train(_tiny_config(visits=2, validate_every=2), [root], out)
     with pytest.raises(ValueError, match="another config"):
-        train(_tiny_config(visits=4, validate_every=2), [root], out)
-    train(_tiny_config(visits=4, validate_every=2), [root], out, restart=True)
+        train(_tiny_config(visits=2, validate_every=2, lr=0.01), [root], out)
+    train(_tiny_config(visits=4, validate_every=2), [root], out)  # continues at visit 2
+    history = load_checkpoint(out).meta["history"]
+    assert [h["visit"] for h in history] == [0, 2, 4]
+    train(_tiny_config(visits=4, validate_every=2, lr=0.01), [root], out, restart=True)
+    assert [h["visit"] for h in load_checkpoint(out).meta["history"]] == [0, 2, 4]
 
 
 def test_bad_data_is_refused(root, tmp_path):

@@ -301,6 +301,18 @@ def _config_dict(config: TrainConfig) -> dict[str, Any]:
     return dataclasses.asdict(config)
 
 
+# How long to train and how often to validate may change between a run and its resumption
+# (e.g. a longer budget); everything else must match the saved state.
+SCHEDULE_FIELDS = ("visits", "validate_every", "patience")
+
+
+def _same_run(saved: dict[str, Any], config: TrainConfig) -> bool:
+    now = _config_dict(config)
+    return {k: v for k, v in saved.items() if k not in SCHEDULE_FIELDS} == {
+        k: v for k, v in now.items() if k not in SCHEDULE_FIELDS
+    }
+
+
 def train(
     config: TrainConfig,
     roots: list[Path],
@@ -344,7 +356,7 @@ def train(
     sp = state_path(out)
     if sp.exists() and not restart:
         saved = torch.load(sp, map_location="cpu", weights_only=False)
-        if saved.get("format") != STATE_FORMAT or saved.get("config") != _config_dict(config):
+        if saved.get("format") != STATE_FORMAT or not _same_run(saved.get("config", {}), config):
             raise ValueError(f"{sp} holds a run with another config; pass --restart to start over")
         net.load_state_dict(saved["net"])
         opt.load_state_dict(saved["optimiser"])
