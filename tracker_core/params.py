@@ -55,6 +55,12 @@ class TrackerParams:
     confidence_batch: int = 64  # 64-sample Confidence-Net batches ...
     hard_negative_pool: int = 256  # ... negatives scored from a pool (py-MDNet: 1024) ...
     hard_negatives: int = 32  # ... keeping the 32 most target-like
+    # ours (speed): in online updates the pools of this many iterations are scored together,
+    # with the weights of the first of them (py-MDNet: 1, every iteration); 10 = once per
+    # update. The first frame starts from random heads, whose scores say nothing after a few
+    # iterations: it keeps py-MDNet's per-iteration scoring (init_hard_negative_rescore).
+    hard_negative_rescore: int = 10
+    init_hard_negative_rescore: int = 1
     # --- optimiser (3.5.5): SGD, momentum 0.9, weight decay 0.0005, lr 0.001. The first
     # frame uses 0.002 for 60 iterations (ours): a random conv4-fc5 has to learn from scratch
     # there (0.001/30 left the heads near chance, 0.005 was unstable on small targets);
@@ -77,3 +83,5 @@ class TrackerParams:
             raise ValueError("max_iter must be >= 1")
         if not 0.0 < self.confidence_threshold < 1.0:
             raise ValueError("confidence_threshold must be in (0, 1)")
+        if self.hard_negative_rescore < 1 or self.init_hard_negative_rescore < 1:
+            raise ValueError("hard_negative_rescore and init_hard_negative_rescore must be >= 1")

@@ -16,7 +16,10 @@ Choices where Algorithm 1 is silent (all in :class:`~tracker_core.params.Tracker
 * When re-detection fails too, the frame keeps the previous estimate (py-MDNet), so a
   lost target does not drag the box away.
 * Online updates optimise the Transformation-Net and Confidence-Net losses summed (the
-  offline alternation is kept for offline training).
+  offline alternation is kept for offline training), in one forward pass. Hard negatives
+  are picked from each iteration's own pool, but the pools of an update are scored
+  together with the update's starting weights (``hard_negative_rescore``; the first frame,
+  whose heads start random, rescores every iteration): one eval pass instead of ten.
 """
 
 from __future__ import annotations
@@ -168,6 +171,7 @@ class TIMRTracker:
             self._init_opt,
             "first_frame",
             "initial",
+            p.init_hard_negative_rescore,
         )
         keep = FrameSamples(
             index=index,
@@ -363,6 +367,7 @@ class TIMRTracker:
             self._update_opt,
             reason,
             "short" if reason == "failure" else "long",
+            p.hard_negative_rescore,
         )
 
     def _train(
@@ -373,39 +378,45 @@ class TIMRTracker:
         opt: torch.optim.Optimizer,
         reason: UpdateReason,
         memory: str,
+        rescore: int = 1,
     ) -> UpdateTrace:
-        """SGD on conv4-fc9 from cached features; hard-negative mining for the confidences."""
+        """SGD on conv4-fc9 from cached features; hard-negative mining for the confidences.
+
+        Each iteration's batches are drawn as before (transformation samples, positives, a
+        pool of negatives); the pools' negatives are scored in eval mode once every
+        ``rescore`` iterations, for the pools of those iterations together, and each
+        iteration keeps the most target-like of its own pool. One training forward
+        carries both heads' samples; the losses are taken on their own rows.
+        """
         t0 = time.perf_counter()
         p = self.params
-        rng = self._rng
         n_t, n_pos, n_neg = (len(data.transform_features), len(data.positives), len(data.negatives))
         t_losses: list[float] = []
         c_losses: list[float] = []
         params = [q for g in opt.param_groups for q in g["params"]]
-        for _ in range(iterations):
-            if n_t == 0 or n_pos == 0 or n_neg == 0:
-                break
-            ti = torch.from_numpy(rng.choice(n_t, min(transform_batch, n_t), replace=False))
-            pi = torch.from_numpy(
-                rng.choice(n_pos, p.confidence_batch // 2, replace=n_pos < p.confidence_batch // 2)
-            )
-            pool = torch.from_numpy(
-                rng.choice(n_neg, min(p.hard_negative_pool, n_neg), replace=False)
-            )
-            _, neg_scores = self._score(data.negatives[pool])
-            hard = pool[neg_scores.topk(min(p.hard_negatives, len(pool))).indices]
+        ready = n_t > 0 and n_pos > 0 and n_neg > 0
+        draws = [self._draw_batch(n_t, n_pos, n_neg, transform_batch) for _ in range(iterations)]
+        neg_scores = torch.empty(n_neg)
+        every = max(1, rescore)
+        for it, (ti, pi, pool) in enumerate(draws if ready else []):
+            if it % every == 0:
+                todo = torch.unique(torch.cat([d[2] for d in draws[it : it + every]]))
+                neg_scores[todo] = self._score(data.negatives[todo])[1]
+            hard = pool[neg_scores[pool].topk(min(p.hard_negatives, len(pool))).indices]
             self.net.train()
-            trans_logits, _ = self.net(data.transform_features[ti])
+            n_ti = len(ti)
+            batch = torch.cat(
+                [data.transform_features[ti], data.positives[pi], data.negatives[hard]]
+            )
+            trans_logits, conf_logits = self.net(batch)
             labels = data.transform_labels[ti]
             t_loss = F.cross_entropy(
-                trans_logits.reshape(-1, trans_logits.shape[-1]), labels.reshape(-1)
+                trans_logits[:n_ti].reshape(-1, trans_logits.shape[-1]), labels.reshape(-1)
             )
-            conf_in = torch.cat([data.positives[pi], data.negatives[hard]])
             conf_target = torch.cat(
                 [torch.ones(len(pi), dtype=torch.int64), torch.zeros(len(hard), dtype=torch.int64)]
             )
-            _, conf_logits = self.net(conf_in)
-            c_loss = F.cross_entropy(conf_logits, conf_target)
+            c_loss = F.cross_entropy(conf_logits[n_ti:], conf_target)
             opt.zero_grad(set_to_none=True)
             (t_loss + c_loss).backward()
             torch.nn.utils.clip_grad_norm_(params, p.grad_clip)
@@ -424,6 +435,21 @@ class TIMRTracker:
             confidence_losses=tuple(c_losses),
             seconds=time.perf_counter() - t0,
         )
+
+    def _draw_batch(
+        self, n_t: int, n_pos: int, n_neg: int, transform_batch: int
+    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """Indices of one iteration: transformation samples, positives, negatives' pool."""
+        p = self.params
+        rng = self._rng
+        if n_t == 0 or n_pos == 0 or n_neg == 0:
+            empty = torch.empty(0, dtype=torch.int64)
+            return empty, empty, empty
+        half = p.confidence_batch // 2
+        ti = torch.from_numpy(rng.choice(n_t, min(transform_batch, n_t), replace=False))
+        pi = torch.from_numpy(rng.choice(n_pos, half, replace=n_pos < half))
+        pool = torch.from_numpy(rng.choice(n_neg, min(p.hard_negative_pool, n_neg), replace=False))
+        return ti, pi, pool
 
 
 def _revisits(box: np.ndarray, visited: list[np.ndarray], sigma: float) -> bool:

@@ -135,3 +135,44 @@ def test_box_partly_outside_the_frame_and_grayscale_frames(easy):
     for frame in gray[1:]:
         ft = setup.tracker.track(frame)
         assert np.isfinite(ft.box).all() and 0 <= ft.box[0] <= w and 0 <= ft.box[1] <= h
+
+
+@pytest.fixture(scope="module")
+def initialised(easy):
+    """A tracker after its first frame (few first-frame iterations: only the memory matters)."""
+    params = dataclasses.replace(FAST, init_iterations=3)
+    tracker = create_tracker("mt", None, 0, params).tracker
+    tracker.initialize(easy.frames[0], Box.from_xywh(*easy.groundtruth[0]))
+    return tracker
+
+
+@pytest.mark.parametrize("rescore, expected_scorings", [(1, 10), (4, 3), (10, 1), (25, 1)])
+def test_hard_negatives_are_scored_once_per_rescore_period(
+    initialised, monkeypatch, rescore, expected_scorings
+):
+    """Pools of ``rescore`` iterations are scored in one eval pass (updates: 10, init: 1)."""
+    tracker = initialised
+    data = tracker._memories.long.collect()
+    scored: list[int] = []
+    score = tracker._score
+
+    def counting(feats):
+        scored.append(len(feats))
+        return score(feats)
+
+    monkeypatch.setattr(tracker, "_score", counting)
+    update = tracker._train(data, 10, 81, tracker._update_opt, "periodic", "long", rescore)
+    assert len(scored) == expected_scorings
+    # each scoring covers the distinct negatives of its iterations' pools, no more
+    pool = tracker.params.hard_negative_pool
+    assert all(n <= min(len(data.negatives), rescore * pool) for n in scored)
+    assert len(update.transform_losses) == len(update.confidence_losses) == 10
+    assert (
+        np.isfinite(update.transform_losses).all() and np.isfinite(update.confidence_losses).all()
+    )
+
+
+@pytest.mark.parametrize("field", ["hard_negative_rescore", "init_hard_negative_rescore"])
+def test_hard_negative_rescore_must_be_positive(field):
+    with pytest.raises(ValueError, match="hard_negative_rescore"):
+        TrackerParams(**{field: 0})

@@ -15,6 +15,7 @@ from tracker_core.cli import main
 from tracker_core.datasets import write_otb_boxes
 from tracker_core.models import random_checkpoint
 from tracker_core.network import Backbone, ModelConfig, TIMRNet, load_checkpoint
+from tracker_core.params import TrackerParams
 from tracker_core.training import TrainConfig, train
 from tracker_core.training import loop as training_loop
 from tracker_core.training.domains import build_domain, draw_batch, pick_frames
@@ -149,6 +150,24 @@ def _write_root(root: Path, names: list[str], n_frames: int = 8) -> Path:
     return root
 
 
+# Validation tracks with a cheap online tracker here (the real one trains 60 iterations on
+# every first frame): these tests are about the training loop, not tracking quality.
+FAST = TrackerParams(
+    init_positives=20,
+    init_negatives=50,
+    init_transform_pool=81,
+    init_transform_batch=81,
+    init_iterations=2,
+    n_candidates=16,
+    update_iterations=1,
+    max_iter=3,
+)
+
+
+def _train(config: TrainConfig, roots, out, **kw):
+    return train(config, roots, out, tracker_params=FAST, **kw)
+
+
 def _tiny_config(**kw) -> TrainConfig:
     base = dict(
         frames_per_domain=3,
@@ -169,7 +188,7 @@ def root(tmp_path_factory):
 
 
 def test_train_writes_a_loadable_checkpoint_with_history(root, tmp_path):
-    out = train(_tiny_config(), [root], tmp_path / "m.pt", command="test")
+    out = _train(_tiny_config(), [root], tmp_path / "m.pt", command="test")
     ckpt = load_checkpoint(out)
     meta = ckpt.meta
     assert meta["kind"] == "offline-trained"
@@ -179,21 +198,22 @@ def test_train_writes_a_loadable_checkpoint_with_history(root, tmp_path):
     assert meta["best_visit"] in (0, 6, 12)
     assert ckpt.config.n_domains == 1
     assert all(torch.isfinite(v).all() for v in ckpt.state_dict.values())
-    # fp16 on disk: small
-    assert out.stat().st_size < 6e6
+    # fp16 on disk: ~9 MB for 4.4 M parameters
+    raw = torch.load(out, weights_only=True)["state_dict"]
+    assert {v.dtype for v in raw.values() if v.is_floating_point()} == {torch.float16}
     # the training state is kept next to it, for resuming
     assert state_path(out).exists()
 
 
 def test_sd_uses_one_head_set(root, tmp_path):
-    train(_tiny_config(domains="sd", visits=4, validate_every=4), [root], tmp_path / "s.pt")
+    _train(_tiny_config(domains="sd", visits=4, validate_every=4), [root], tmp_path / "s.pt")
     saved = torch.load(state_path(tmp_path / "s.pt"), weights_only=False)
     assert sum(k.startswith("transform_heads.") and k.endswith("weight") for k in saved["net"]) == 1
 
 
 def test_interrupted_training_resumes_to_the_same_weights(root, tmp_path, monkeypatch):
     config = _tiny_config()
-    whole = load_checkpoint(train(config, [root], tmp_path / "whole.pt")).state_dict
+    whole = load_checkpoint(_train(config, [root], tmp_path / "whole.pt")).state_dict
 
     real = training_loop.train_visit
     calls = {"n": 0}
@@ -207,31 +227,31 @@ def test_interrupted_training_resumes_to_the_same_weights(root, tmp_path, monkey
     monkeypatch.setattr(training_loop, "train_visit", dying)
     out = tmp_path / "cut.pt"
     with pytest.raises(KeyboardInterrupt):
-        train(config, [root], out)
+        _train(config, [root], out)
     monkeypatch.setattr(training_loop, "train_visit", real)
-    resumed = load_checkpoint(train(config, [root], out)).state_dict
+    resumed = load_checkpoint(_train(config, [root], out)).state_dict
     for key, value in whole.items():
         torch.testing.assert_close(resumed[key], value, rtol=0, atol=0, msg=key)
 
 
 def test_resume_with_another_config_is_refused_but_a_longer_schedule_continues(root, tmp_path):
     out = tmp_path / "m.pt"
-    train(_tiny_config(visits=2, validate_every=2), [root], out)
+    _train(_tiny_config(visits=2, validate_every=2), [root], out)
     with pytest.raises(ValueError, match="another config"):
-        train(_tiny_config(visits=2, validate_every=2, lr=0.01), [root], out)
-    train(_tiny_config(visits=4, validate_every=2), [root], out)  # continues at visit 2
+        _train(_tiny_config(visits=2, validate_every=2, lr=0.01), [root], out)
+    _train(_tiny_config(visits=4, validate_every=2), [root], out)  # continues at visit 2
     history = load_checkpoint(out).meta["history"]
     assert [h["visit"] for h in history] == [0, 2, 4]
-    train(_tiny_config(visits=4, validate_every=2, lr=0.01), [root], out, restart=True)
+    _train(_tiny_config(visits=4, validate_every=2, lr=0.01), [root], out, restart=True)
     assert [h["visit"] for h in load_checkpoint(out).meta["history"]] == [0, 2, 4]
 
 
 def test_bad_data_is_refused(root, tmp_path):
     with pytest.raises(ValueError, match="validation sequences not in the data"):
-        train(_tiny_config(validation=("Nope",)), [root], tmp_path / "m.pt")
+        _train(_tiny_config(validation=("Nope",)), [root], tmp_path / "m.pt")
     evaluation = _write_root(tmp_path / "eval", ["E"], n_frames=3)
     with pytest.raises(ValueError, match="evaluation set"):
-        train(_tiny_config(), [evaluation], tmp_path / "m.pt")
+        _train(_tiny_config(), [evaluation], tmp_path / "m.pt")
 
 
 def test_cli_train_and_track_with_the_result(root, tmp_path):
@@ -248,9 +268,7 @@ def test_cli_train_and_track_with_the_result(root, tmp_path):
             "--validate-every",
             "4",
             "--validation",
-            "V",
-            "--validation-frames",
-            "3",
+            "",  # no held-out sequence: no validation, the last weights are kept
             "--frames-per-domain",
             "3",
             "--synthetic",

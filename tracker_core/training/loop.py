@@ -226,13 +226,20 @@ def export_network(
 # --------------------------------------------------------------------------- validation
 
 
-def validate(net: TIMRNet, sequences: list[Sequence], config: TrainConfig) -> dict[str, float]:
-    """Tracking AUC of each validation sequence's first ``validation_frames`` frames."""
+def validate(
+    net: TIMRNet,
+    sequences: list[Sequence],
+    config: TrainConfig,
+    params: TrackerParams | None = None,
+) -> dict[str, float]:
+    """Tracking AUC of each validation sequence's first ``validation_frames`` frames, with
+    the online tracker at ``params`` (default: the tracker's defaults)."""
     scores = {}
     state = net.state_dict()
     for seq in sequences:
         tracker_net = build_network(Checkpoint(net.config, state), config.mode)
-        tracker = TIMRTracker(tracker_net, TrackerParams(mode=config.mode), config.seed)
+        run_params = dataclasses.replace(params or TrackerParams(), mode=config.mode)
+        tracker = TIMRTracker(tracker_net, run_params, config.seed)
         box = Box.from_xywh(*seq.groundtruth[0])
         frames = list(track_sequence(tracker, seq, box, 0, config.validation_frames))
         gt = seq.groundtruth[: len(frames)]
@@ -320,8 +327,12 @@ def train(
     *,
     restart: bool = False,
     command: str = "",
+    tracker_params: TrackerParams | None = None,
 ) -> Path:
-    """Train, validate, keep the best; -> ``out``, the best checkpoint (fp16 weights)."""
+    """Train, validate, keep the best; -> ``out``, the best checkpoint (fp16 weights).
+
+    ``tracker_params``: the online tracker that validation runs (default: the defaults,
+    which is what the checkpoint will be used with)."""
     t_start = time.perf_counter()
     out = Path(out)
     split = split_sequences([Path(r) for r in roots], config.validation)
@@ -396,6 +407,7 @@ def train(
             "code_version": __version__,
             "data": sorted(d.name for d in domains),
             "validation_sequences": [s.name for s in split.validation],
+            "validation_tracker_params": dataclasses.asdict(tracker_params or TrackerParams()),
             "best_visit": best["visit"],
             "best_validation_auc": best["auc"],
             "history": history,
@@ -407,7 +419,9 @@ def train(
         """Validate at ``visit``; True when training should stop."""
         nonlocal bad
         state = shared_state(net)
-        scores = validate(export_network(config, state, probe, ref), split.validation, config)
+        scores = validate(
+            export_network(config, state, probe, ref), split.validation, config, tracker_params
+        )
         auc = float(np.mean(list(scores.values()))) if scores else 0.0
         history.append({"visit": visit, "auc": auc, "per_sequence": scores, **running()})
         improved = auc > best["auc"]
