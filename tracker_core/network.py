@@ -76,6 +76,8 @@ def local_response_norm(
             denom[:, :-offset].add_(sq[:, offset:], alpha=scale)
     if beta == 0.75:
         r = denom.rsqrt_()
+        if x.requires_grad and torch.is_grad_enabled():  # autograd needs r unchanged
+            return x * r * r.sqrt()
         out = x * r
         return out.mul_(r.sqrt_())
     return x * denom.pow_(-beta)

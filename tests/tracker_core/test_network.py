@@ -83,6 +83,19 @@ def test_local_response_norm_equals_torch(
     assert float((expected - x / k**beta).abs().max()) > 1e-3
 
 
+@pytest.mark.parametrize("beta", [0.75, 0.5])
+def test_local_response_norm_gradient_equals_torch(beta: float) -> None:
+    """Backprop through it works (offline training of conv1-2, layer dropping)."""
+    gen = torch.Generator().manual_seed(1)
+    x = (torch.rand(2, 8, 5, 5, generator=gen) * 30).requires_grad_(True)
+    ref = x.detach().clone().requires_grad_(True)
+    weights = torch.rand(2, 8, 5, 5, generator=gen)
+    (local_response_norm(x, 5, 1e-4, beta, 2.0) * weights).sum().backward()
+    (nn.LocalResponseNorm(5, 1e-4, beta, 2.0)(ref) * weights).sum().backward()
+    assert x.grad is not None and ref.grad is not None
+    torch.testing.assert_close(x.grad, ref.grad, rtol=1e-5, atol=1e-7)
+
+
 def test_local_response_norm_hand_value() -> None:
     """One channel of value v among zeros: v / (k + alpha/size * v^2)^beta."""
     x = torch.zeros(1, 7, 1, 1)
