@@ -50,6 +50,12 @@ def add_parser(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None
     tr.add_argument("--synthetic", type=int, default=d.synthetic_domains, help="synthetic domains")
     tr.add_argument("--optimiser", choices=("sgd", "adam"), default=d.optimiser)
     tr.add_argument("--lr", type=float, default=d.lr)
+    tr.add_argument(
+        "--keep",
+        choices=("best", "last"),
+        default="best",
+        help="write the best weights by validation (default) or the last ones",
+    )
     tr.add_argument("--restart", action="store_true", help="ignore OUT.state, start over")
     tr.set_defaults(func=cmd_train)
 
@@ -74,7 +80,9 @@ def cmd_train(args: argparse.Namespace) -> int:
             lr=args.lr,
         )
         command = "timr " + shlex.join(sys.argv[1:]) if sys.argv[1:2] == ["train"] else ""
-        out = train(config, args.data, args.out, restart=args.restart, command=command)
+        out = train(
+            config, args.data, args.out, restart=args.restart, command=command, keep=args.keep
+        )
     except (ValueError, FileNotFoundError) as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2

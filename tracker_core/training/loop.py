@@ -34,7 +34,7 @@ import logging
 import time
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import Any, Literal
 
 import numpy as np
 import torch
@@ -328,11 +328,13 @@ def train(
     restart: bool = False,
     command: str = "",
     tracker_params: TrackerParams | None = None,
+    keep: Literal["best", "last"] = "best",
 ) -> Path:
     """Train, validate, keep the best; -> ``out``, the best checkpoint (fp16 weights).
 
     ``tracker_params``: the online tracker that validation runs (default: the defaults,
-    which is what the checkpoint will be used with)."""
+    which is what the checkpoint will be used with). ``keep="last"`` writes the last
+    weights instead of the best (equal-budget comparisons); the state keeps both."""
     t_start = time.perf_counter()
     out = Path(out)
     split = split_sequences([Path(r) for r in roots], config.validation)
@@ -398,10 +400,12 @@ def train(
         torch.save(payload, tmp)
         tmp.replace(sp)
 
-    def write_best() -> None:
-        final = export_network(config, best["state"], probe, ref)
+    def write_best(last: bool = False) -> None:
+        state = shared_state(net) if last else best["state"]
+        final = export_network(config, state, probe, ref)
         meta = {
             "kind": "offline-trained",
+            "kept": f"last (visit {visit})" if last else "best by validation",
             "train_config": _config_dict(config),
             "command": command,
             "code_version": __version__,
@@ -481,6 +485,6 @@ def train(
                 break
     if not split.validation:
         best.update(state=shared_state(net), visit=visit)
-    write_best()
+    write_best(last=keep == "last")
     save_state()
     return out
