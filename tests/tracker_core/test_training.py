@@ -8,6 +8,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 import pytest
+import scipy.io as scipy_io
 import torch
 
 from tests.clips import easy_clip
@@ -21,9 +22,6 @@ from tracker_core.training import loop as training_loop
 from tracker_core.training.domains import build_domain, draw_batch, pick_frames
 from tracker_core.training.loop import activation_rms, export_network, state_path
 from tracker_core.training.matconvnet import VGG_M_SHAPES, load_vgg_m, read_vgg_m_convs
-
-scipy_io = pytest.importorskip("scipy.io")
-
 
 # --------------------------------------------------------------------------- .mat loader
 
