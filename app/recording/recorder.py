@@ -47,11 +47,11 @@ from collections.abc import Iterable, Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
 
-import cv2
 import numpy as np
 import rerun as rr
 import rerun.blueprint as rrb
 
+from app.media import encode_jpeg
 from tracker_core.datasets import FrameSource, Sequence
 from tracker_core.trace import FrameTrace, TraceHeader
 
@@ -121,16 +121,6 @@ def blueprint(header: TraceHeader) -> rrb.Blueprint:
         rrb.BlueprintPanel(state="collapsed"),
         rrb.SelectionPanel(state="collapsed"),
     )
-
-
-def encode_jpeg(frame: np.ndarray, quality: int) -> bytes:
-    """RGB ``(H, W, 3)`` uint8 -> JPEG bytes."""
-    ok, buf = cv2.imencode(
-        ".jpg", cv2.cvtColor(frame, cv2.COLOR_RGB2BGR), [cv2.IMWRITE_JPEG_QUALITY, quality]
-    )
-    if not ok:
-        raise ValueError("JPEG encoding failed")
-    return buf.tobytes()
 
 
 def _xywh(box: np.ndarray) -> np.ndarray:

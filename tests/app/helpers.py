@@ -18,27 +18,9 @@ from fastapi.testclient import TestClient
 
 from app.main import create_app
 from app.settings import Settings
-from tracker_core.params import TrackerParams
+from tests.clips import FAST  # noqa: F401  (the app tests import it from here)
 from tracker_core.synthetic import SyntheticConfig, make_sequence, write_video
 
-#: The real tracker with far less work per frame (~0.15 s on one thread here).
-FAST = TrackerParams(
-    init_positives=20,
-    init_negatives=50,
-    init_transform_pool=81,
-    init_transform_batch=81,
-    init_iterations=2,
-    n_candidates=16,
-    update_iterations=1,
-    max_iter=3,
-    hard_negative_pool=32,
-    hard_negatives=8,
-    init_memory_positives=20,
-    init_memory_negatives=50,
-    frame_negatives=5,
-    confidence_batch=16,
-    transform_batch=27,
-)
 WIDTH, HEIGHT = 160, 120
 
 

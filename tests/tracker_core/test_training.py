@@ -11,12 +11,11 @@ import pytest
 import scipy.io as scipy_io
 import torch
 
-from tests.clips import easy_clip
+from tests.clips import FAST, easy_clip
 from tracker_core.cli import main
 from tracker_core.datasets import write_otb_boxes
 from tracker_core.models import random_checkpoint
 from tracker_core.network import Backbone, ModelConfig, TIMRNet, load_checkpoint
-from tracker_core.params import TrackerParams
 from tracker_core.training import TrainConfig, train
 from tracker_core.training import loop as training_loop
 from tracker_core.training.domains import build_domain, draw_batch, pick_frames
@@ -148,20 +147,8 @@ def _write_root(root: Path, names: list[str], n_frames: int = 8) -> Path:
     return root
 
 
-# Validation tracks with a cheap online tracker here (the real one trains 60 iterations on
-# every first frame): these tests are about the training loop, not tracking quality.
-FAST = TrackerParams(
-    init_positives=20,
-    init_negatives=50,
-    init_transform_pool=81,
-    init_transform_batch=81,
-    init_iterations=2,
-    n_candidates=16,
-    update_iterations=1,
-    max_iter=3,
-)
-
-
+# Validation tracks with a cheap online tracker (FAST): these tests are about the training
+# loop, not tracking quality.
 def _train(config: TrainConfig, roots, out, **kw):
     return train(config, roots, out, tracker_params=FAST, **kw)
 
