@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import io
 import json
+import threading
 import time
 import zipfile
 from collections.abc import Callable, Iterator
@@ -14,6 +15,7 @@ from typing import Any
 
 import cv2
 import numpy as np
+import uvicorn
 from fastapi.testclient import TestClient
 
 from app.main import create_app
@@ -133,3 +135,24 @@ def read_events(client: TestClient, run_id: str, **headers: str) -> list[dict[st
 
 def frame_array(n: int) -> np.ndarray:
     return synthetic(n).frames
+
+
+@contextmanager
+def serve(settings: Settings) -> Iterator[str]:
+    """A real uvicorn server on a free loopback port (a thread); -> its base URL."""
+    config = uvicorn.Config(
+        create_app(settings), host="127.0.0.1", port=0, log_level="warning", lifespan="on"
+    )
+    server = uvicorn.Server(config)
+    thread = threading.Thread(target=server.run, daemon=True)
+    thread.start()
+    deadline = time.monotonic() + 30
+    while not server.started:
+        assert thread.is_alive() and time.monotonic() < deadline, "uvicorn did not start"
+        time.sleep(0.02)
+    port = server.servers[0].sockets[0].getsockname()[1]
+    try:
+        yield f"http://127.0.0.1:{port}"
+    finally:
+        server.should_exit = True
+        thread.join(60)

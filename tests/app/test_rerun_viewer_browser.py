@@ -13,17 +13,14 @@ from __future__ import annotations
 
 import os
 import shutil
-import threading
 import time
 from collections.abc import Iterator
 from pathlib import Path
 
 import httpx
 import pytest
-import uvicorn
 
-from app.main import create_app
-from tests.app.helpers import app_settings
+from tests.app.helpers import app_settings, serve
 from tests.browser import CHROMIUM, FLAGS, MISSING
 
 ARTIFACTS = Path(os.environ.get("TIMR_TEST_ARTIFACTS", "out/test-artifacts"))
@@ -33,31 +30,16 @@ ARTIFACTS = Path(os.environ.get("TIMR_TEST_ARTIFACTS", "out/test-artifacts"))
 def server(tmp_path_factory, media) -> Iterator[tuple[str, str]]:
     """(base URL, id of a finished 4-frame run)."""
     data_dir = tmp_path_factory.mktemp("viewer-data")
-    config = uvicorn.Config(
-        create_app(app_settings(data_dir)), host="127.0.0.1", port=0, log_level="warning"
-    )
-    srv = uvicorn.Server(config)
-    thread = threading.Thread(target=srv.run, daemon=True)
-    thread.start()
-    deadline = time.monotonic() + 30
-    while not srv.started:
-        assert thread.is_alive() and time.monotonic() < deadline, "uvicorn did not start"
-        time.sleep(0.02)
-    base = f"http://127.0.0.1:{srv.servers[0].sockets[0].getsockname()[1]}"
-    try:
-        with httpx.Client(base_url=base, timeout=120) as http:
-            video = http.post("/api/videos", files={"file": ("clip.mp4", media["v12"])}).json()
-            run = http.post(
-                "/api/runs", json={"video_id": video["id"], "box": media["box12"], "max_frames": 4}
-            ).json()
-            deadline = time.monotonic() + 120
-            while http.get(f"/api/runs/{run['id']}").json()["status"] in ("queued", "running"):
-                assert time.monotonic() < deadline, "the run did not finish"
-                time.sleep(0.1)
+    with serve(app_settings(data_dir)) as base, httpx.Client(base_url=base, timeout=120) as http:
+        video = http.post("/api/videos", files={"file": ("clip.mp4", media["v12"])}).json()
+        run = http.post(
+            "/api/runs", json={"video_id": video["id"], "box": media["box12"], "max_frames": 4}
+        ).json()
+        deadline = time.monotonic() + 120
+        while http.get(f"/api/runs/{run['id']}").json()["status"] in ("queued", "running"):
+            assert time.monotonic() < deadline, "the run did not finish"
+            time.sleep(0.1)
         yield base, run["id"]
-    finally:
-        srv.should_exit = True
-        thread.join(60)
 
 
 def test_viewer_files_are_served_same_origin_with_the_right_types(server):

@@ -4,38 +4,12 @@ the ``timr serve`` command line."""
 from __future__ import annotations
 
 import argparse
-import threading
-import time
-from collections.abc import Iterator
-from contextlib import contextmanager
 
 import httpx
 import pytest
-import uvicorn
 
-from app.main import create_app
 from app.server import add_arguments, run, settings_from_args
-from tests.app.helpers import app_settings, parse_sse
-
-
-@contextmanager
-def serve(settings) -> Iterator[str]:
-    config = uvicorn.Config(
-        create_app(settings), host="127.0.0.1", port=0, log_level="warning", lifespan="on"
-    )
-    server = uvicorn.Server(config)
-    thread = threading.Thread(target=server.run, daemon=True)
-    thread.start()
-    deadline = time.monotonic() + 30
-    while not server.started:
-        assert thread.is_alive() and time.monotonic() < deadline, "uvicorn did not start"
-        time.sleep(0.02)
-    port = server.servers[0].sockets[0].getsockname()[1]
-    try:
-        yield f"http://127.0.0.1:{port}"
-    finally:
-        server.should_exit = True
-        thread.join(60)
+from tests.app.helpers import app_settings, parse_sse, serve
 
 
 def test_real_server_upload_run_and_live_events(tmp_path, media):

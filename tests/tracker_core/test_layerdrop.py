@@ -20,14 +20,7 @@ from tracker_core.layerdrop.score import (
 )
 from tracker_core.layerdrop.train import TrainConfig, replayed_cut, train
 
-
-@pytest.fixture(autouse=True)
-def _one_thread() -> object:
-    """Tiny models on a shared 2-core machine: threads only add contention (10x slower)."""
-    before = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(before)
+pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
 
 # ----------------------------------------------------------------------------- score

@@ -161,26 +161,29 @@ def cached_domains(
 # --------------------------------------------------------------------------- networks
 
 
-def initial_network(config: TrainConfig, n_heads: int) -> TIMRNet:
-    """conv1-fc5 from the configured backbone source, fresh heads for ``n_heads`` domains."""
+def initial_shared_state(config: TrainConfig) -> dict[str, torch.Tensor]:
+    """conv1-fc5 from the configured backbone source (read, and for VGG-M calibrated, once)."""
     source = config.backbone
     if source == "random":
         ckpt = random_checkpoint()
     elif source.endswith(".mat"):
+        from tracker_core.models import calibration_crops
         from tracker_core.training.matconvnet import load_vgg_m
 
         ckpt = random_checkpoint()  # conv4-fc5 stay the seeded random ones
         net = build_network(ckpt, config.mode)
         load_vgg_m(net.backbone, source)
         # Unit-variance conv outputs, as the random backbone: online lrs then transfer.
-        from tracker_core.models import calibration_crops
-
         calibrate_backbone(net.backbone, to_input(calibration_crops()))
         ckpt = Checkpoint(net.config, net.state_dict(), {"kind": "vgg-m", "path": source})
     else:
         ckpt = load_checkpoint(source)
+    return {k: v for k, v in ckpt.state_dict.items() if not k.startswith(_HEAD_PREFIXES)}
+
+
+def initial_network(config: TrainConfig, n_heads: int, shared: dict[str, torch.Tensor]) -> TIMRNet:
+    """``shared`` conv1-fc5, fresh heads for ``n_heads`` domains, conv1-3 frozen."""
     net = TIMRNet(ModelConfig(mode=config.mode, n_domains=n_heads))
-    shared = {k: v for k, v in ckpt.state_dict.items() if not k.startswith(_HEAD_PREFIXES)}
     net.load_state_dict(shared, strict=False)
     net.reset_heads(torch.Generator().manual_seed(config.seed))
     for p in net.backbone.parameters():
@@ -339,7 +342,8 @@ def train(
     out = Path(out)
     split = split_sequences([Path(r) for r in roots], config.validation)
     rng = np.random.default_rng(config.seed)
-    backbone_net = initial_network(config, 1)
+    shared = initial_shared_state(config)
+    backbone_net = initial_network(config, 1, shared)
     log.info(
         "caching conv3 maps: %d training sequences, %d synthetic; validation: %s",
         len(split.train),
@@ -354,7 +358,7 @@ def train(
         sum(d.nbytes for d in domains) / 1e6,
     )
     n_heads = len(domains) if config.domains == "md" else 1
-    net = initial_network(config, n_heads)
+    net = initial_network(config, n_heads, shared)
     probe = _probe(domains, config)
     ref = activation_rms(net, probe)
     opt = _optimiser(net, config)
