@@ -8,7 +8,6 @@ RUN apt-get update && apt-get install -y --no-install-recommends libgl1 libglib2
 COPY pyproject.toml README.md ./
 COPY tracker_core ./tracker_core
 COPY app ./app
-COPY static ./static
 RUN pip install --no-cache-dir torch==2.13.0 --index-url https://download.pytorch.org/whl/cpu \
     && pip install --no-cache-dir .
 ENV TIMR_DATA_DIR=/data

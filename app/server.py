@@ -3,9 +3,10 @@
     timr serve [--host 127.0.0.1] [--port 8000] [--data-dir DIR] [--token TOKEN]
                [--max-upload-mb 500] [--concurrency 1] [--torch-threads N] [--no-demo]
 
-The ``timr`` CLI (tracker_core.cli) imports this module only when ``serve`` is asked for,
-so the core never imports the web stack: it calls :func:`add_arguments` on its subparser
-and :func:`run` with the parsed namespace. ``python -m app`` is the same command.
+The ``timr`` CLI (app.cli, the composition root) imports this module only when ``serve`` is
+asked for, so ``timr track/eval/train`` start without the web stack: it calls
+:func:`add_arguments` on its subparser and :func:`run` with the parsed namespace.
+``python -m app`` is the same command.
 
 Binding to anything but a loopback address needs a token (``--token`` or ``$TIMR_TOKEN``,
 which keeps it out of the process list); the server refuses to start without one.

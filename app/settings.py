@@ -34,12 +34,11 @@ def default_data_dir() -> Path:
 
 
 def default_static_dir() -> Path:
-    """``$TIMR_STATIC_DIR``, else the checkout's ``static/``, else ``./static`` (an installed
-    package, as in the Docker image, run from the folder that holds it)."""
+    """``$TIMR_STATIC_DIR``, else the landing page shipped inside the package (``app/static``,
+    in a checkout and in an installed wheel alike, whatever the working directory)."""
     if env := os.environ.get("TIMR_STATIC_DIR"):
         return Path(env)
-    checkout = Path(__file__).resolve().parents[1] / "static"
-    return checkout if checkout.is_dir() else Path.cwd() / "static"
+    return Path(__file__).resolve().parent / "static"
 
 
 def default_viser_port() -> int:

@@ -28,8 +28,8 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from app.cli import demo_sequence
 from tracker_core.boxes import Box
-from tracker_core.cli import demo_sequence
 from tracker_core.datasets import Sequence, find_sequences
 from tracker_core.peers import make_peer
 from tracker_core.runner import create_tracker

@@ -21,8 +21,8 @@ from pathlib import Path
 
 import numpy as np
 
+from app.cli import demo_sequence, summarise
 from tracker_core.boxes import Box
-from tracker_core.cli import demo_sequence, summarise
 from tracker_core.datasets import Sequence, find_sequences
 from tracker_core.runner import create_tracker, track_sequence
 

@@ -286,8 +286,16 @@ def test_viewer_index_is_made_offline_and_takes_same_origin_paths():
 
 def test_tracker_core_does_not_import_rerun():
     code = (
-        "import sys, tracker_core.cli, tracker_core.runner, tracker_core.trace; "
+        "import sys, tracker_core.runner, tracker_core.trace, tracker_core.evaluation; "
         "assert 'rerun' not in sys.modules and 'app' not in sys.modules, sorted(sys.modules)"
+    )
+    subprocess.run([sys.executable, "-c", code], check=True, cwd=Path(__file__).parents[2])
+
+
+def test_the_cli_imports_rerun_and_the_web_stack_only_when_asked():
+    code = (
+        "import sys, app.cli; "
+        "assert not {'rerun', 'fastapi', 'viser'} & set(sys.modules), sorted(sys.modules)"
     )
     subprocess.run([sys.executable, "-c", code], check=True, cwd=Path(__file__).parents[2])
 
@@ -409,7 +417,7 @@ def _otb_folder(root: Path, n: int) -> Path:
 
 
 def test_timr_track_rrd_writes_a_recording(tmp_path, capsys, monkeypatch):
-    from tracker_core import cli
+    from app import cli
     from tracker_core.runner import create_tracker
 
     # The real tracker with the app tests' light settings (the thesis ones take ~50 s here).

@@ -7,7 +7,7 @@ import json
 import numpy as np
 import pytest
 
-from tracker_core.cli import main
+from app.cli import main
 from tracker_core.datasets import load_sequences, read_otb_boxes
 from tracker_core.synthetic import SyntheticConfig, make_sequence, write_video
 from tracker_core.trace import read_trace

@@ -12,9 +12,10 @@ import cv2
 import numpy as np
 import pytest
 
+from app import cli
+from app.cli import main
 from tests.clips import easy_clip
-from tracker_core import cli, evaluation
-from tracker_core.cli import main
+from tracker_core import evaluation
 from tracker_core.datasets import Sequence, read_otb_boxes, write_otb_boxes
 from tracker_core.evaluation import EvalConfig, run_evaluation, run_tracker
 from tracker_core.params import TrackerParams

@@ -90,7 +90,7 @@ def test_patches_hold_out_whole_sequences(data_root: Path) -> None:
 
 @needs_mlxtend
 def test_fasttrain_cli_writes_the_result(tmp_path: Path) -> None:
-    from tracker_core.cli import main
+    from app.cli import main
 
     out = tmp_path / "r.json"
     argv = ["fasttrain", "--model", "vgg11", "--data", "mnist", "--strategy", "drop"]
@@ -105,7 +105,7 @@ def test_fasttrain_cli_writes_the_result(tmp_path: Path) -> None:
 
 
 def test_fasttrain_timr_needs_patches(tmp_path: Path) -> None:
-    from tracker_core.cli import main
+    from app.cli import main
 
     with pytest.raises(SystemExit, match="patches"):
         main(["fasttrain", "--model", "timr", "--data", "mnist", "--json", str(tmp_path / "x")])

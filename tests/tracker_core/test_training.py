@@ -11,8 +11,8 @@ import pytest
 import scipy.io as scipy_io
 import torch
 
+from app.cli import main
 from tests.clips import FAST, easy_clip
-from tracker_core.cli import main
 from tracker_core.datasets import write_otb_boxes
 from tracker_core.models import random_checkpoint
 from tracker_core.network import Backbone, ModelConfig, TIMRNet, load_checkpoint
