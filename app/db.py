@@ -147,7 +147,162 @@ def _annotation(row: sqlite3.Row) -> AnnotationRecord:
 _RUN_COLUMNS = {f.name for f in fields(RunRecord)}
 
 
-class Store:
+# ---------------------------------------------------------------------------- annotation
+# The segment workflow (issue 14, :mod:`app.annotation`): tables of their own, so the core
+# tables above stay as they were (an old database gains them on its next start).
+_ANNOTATION_SCHEMA = """
+CREATE TABLE IF NOT EXISTS run_options (
+    run_id TEXT PRIMARY KEY REFERENCES runs(id) ON DELETE CASCADE,
+    tracker TEXT NOT NULL,
+    direction TEXT NOT NULL CHECK (direction IN ('forward', 'backward'))
+);
+CREATE TABLE IF NOT EXISTS annotation_workflows (
+    video_id TEXT PRIMARY KEY REFERENCES videos(id) ON DELETE CASCADE,
+    tracker TEXT NOT NULL,
+    seed INTEGER NOT NULL,
+    weights TEXT NOT NULL,
+    revision INTEGER NOT NULL DEFAULT 0,
+    created_at REAL NOT NULL
+);
+CREATE TABLE IF NOT EXISTS annotation_segments (
+    id TEXT PRIMARY KEY,
+    video_id TEXT NOT NULL REFERENCES videos(id) ON DELETE CASCADE,
+    start_frame INTEGER NOT NULL,
+    end_frame INTEGER NOT NULL,
+    start_box TEXT,
+    end_box TEXT,
+    method TEXT NOT NULL CHECK (method IN ('track', 'interpolate')),
+    tracker TEXT NOT NULL,
+    forward_run TEXT,
+    backward_run TEXT,
+    created_at REAL NOT NULL
+);
+CREATE INDEX IF NOT EXISTS segments_by_video ON annotation_segments (video_id, start_frame);
+"""
+
+Tracker = Literal["timr-mt", "timr-st", "csrt"]
+Direction = Literal["forward", "backward"]
+
+
+@dataclass(frozen=True, slots=True)
+class RunOptions:
+    """What a run tracks with and which way (runs without a row: TIMR in the run's mode,
+    forward). A backward run starts on ``start_frame`` and tracks ``frames_total`` frames
+    down from it."""
+
+    run_id: str
+    tracker: Tracker
+    direction: Direction
+
+
+@dataclass(frozen=True, slots=True)
+class WorkflowRecord:
+    """A video under the segment workflow: the tracker its re-tracks use by default, and a
+    revision that every keyframe edit increments."""
+
+    video_id: str
+    tracker: Tracker
+    seed: int
+    weights: str
+    revision: int
+    created_at: float
+
+
+@dataclass(frozen=True, slots=True)
+class SegmentRecord:
+    """The frames strictly between two keyframes (``start_frame``, ``end_frame``); the head
+    before the first keyframe has ``start_frame = -1``, the tail after the last one
+    ``end_frame = frames``. ``start_box``/``end_box``: the keyframe boxes it was made from
+    (None at the video's ends)."""
+
+    id: str
+    video_id: str
+    start_frame: int
+    end_frame: int
+    start_box: tuple[float, float, float, float] | None
+    end_box: tuple[float, float, float, float] | None
+    method: Literal["track", "interpolate"]
+    tracker: Tracker
+    forward_run: str | None
+    backward_run: str | None
+    created_at: float
+
+
+def _json_box(box: tuple[float, ...] | None) -> str | None:
+    return None if box is None else json.dumps(list(box))
+
+
+def _segment(row: sqlite3.Row) -> SegmentRecord:
+    d = dict(row)
+    for k in ("start_box", "end_box"):
+        d[k] = tuple(json.loads(d[k])) if d[k] else None
+    return SegmentRecord(**d)
+
+
+class AnnotationStoreMixin:
+    """Store methods of the segment workflow (mixed into :class:`Store`)."""
+
+    _tx: Any
+    _query: Any
+
+    def put_run_options(self, options: RunOptions) -> None:
+        with self._tx() as c:
+            c.execute(
+                "INSERT OR REPLACE INTO run_options (run_id, tracker, direction) VALUES (?, ?, ?)",
+                (options.run_id, options.tracker, options.direction),
+            )
+
+    def get_run_options(self, run_id: str) -> RunOptions | None:
+        rows = self._query("SELECT * FROM run_options WHERE run_id = ?", (run_id,))
+        return RunOptions(**dict(rows[0])) if rows else None
+
+    def get_workflow(self, video_id: str) -> WorkflowRecord | None:
+        rows = self._query("SELECT * FROM annotation_workflows WHERE video_id = ?", (video_id,))
+        return WorkflowRecord(**dict(rows[0])) if rows else None
+
+    def put_workflow(self, wf: WorkflowRecord) -> None:
+        with self._tx() as c:
+            c.execute(
+                "INSERT OR REPLACE INTO annotation_workflows "
+                "(video_id, tracker, seed, weights, revision, created_at) "
+                "VALUES (?, ?, ?, ?, ?, ?)",
+                (wf.video_id, wf.tracker, wf.seed, wf.weights, wf.revision, wf.created_at),
+            )
+
+    def list_segments(self, video_id: str) -> list[SegmentRecord]:
+        sql = "SELECT * FROM annotation_segments WHERE video_id = ? ORDER BY start_frame"
+        return [_segment(r) for r in self._query(sql, (video_id,))]
+
+    def replace_segments(self, video_id: str, remove: list[str], add: list[SegmentRecord]) -> None:
+        """Delete segments by id and insert others, in one transaction."""
+        with self._tx() as c:
+            for sid in remove:
+                c.execute(
+                    "DELETE FROM annotation_segments WHERE id = ? AND video_id = ?",
+                    (sid, video_id),
+                )
+            for s in add:
+                c.execute(
+                    "INSERT INTO annotation_segments (id, video_id, start_frame, end_frame, "
+                    "start_box, end_box, method, tracker, forward_run, backward_run, created_at) "
+                    "VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?)",
+                    (
+                        s.id,
+                        s.video_id,
+                        s.start_frame,
+                        s.end_frame,
+                        _json_box(s.start_box),
+                        _json_box(s.end_box),
+                        s.method,
+                        s.tracker,
+                        s.forward_run,
+                        s.backward_run,
+                        s.created_at,
+                    ),
+                )
+
+
+class Store(AnnotationStoreMixin):
     """Thread-safe access to the database; every method is one short transaction."""
 
     def __init__(self, path: Path) -> None:
@@ -161,6 +316,7 @@ class Store:
         self._conn.execute("PRAGMA busy_timeout=5000")
         with self._lock:
             self._conn.executescript(_SCHEMA)  # idempotent; commits on its own
+            self._conn.executescript(_ANNOTATION_SCHEMA)
             self._conn.execute(f"PRAGMA user_version={SCHEMA_VERSION}")
 
     def close(self) -> None:

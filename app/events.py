@@ -47,7 +47,7 @@ def _num(value: float) -> float | None:
 
 def frame_events(ft: FrameTrace, run: RunRecord) -> list[tuple[str, dict[str, Any]]]:
     """The (type, data) events one traced frame makes."""
-    done = ft.index - run.start_frame + 1
+    done = abs(ft.index - run.start_frame) + 1  # backward runs count down
     out: list[tuple[str, dict[str, Any]]] = [
         (
             "frame",

@@ -17,18 +17,21 @@ over. A *re-run* is a new run with the same inputs.
 
 from __future__ import annotations
 
+import dataclasses
 import logging
 import os
 import queue
 import threading
 import time
+from collections.abc import Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Literal
 
+import cv2
 import numpy as np
 
-from app.db import RunRecord, Store, VideoRecord
+from app.db import Direction, RunOptions, RunRecord, Store, VideoRecord
 from app.events import EventHub, frame_events, terminal_event
 from app.media import open_sequence
 from app.recording.recorder import FrameTap
@@ -36,11 +39,13 @@ from app.recording.runs import LiveRecording, Recordings
 from app.settings import Settings
 from app.storage import DataDir
 from app.tracks import read_run_trace
+from tracker_core.actions import Mode
 from tracker_core.boxes import Box
 from tracker_core.datasets import Sequence, write_otb_boxes
 from tracker_core.models import RANDOM
-from tracker_core.runner import create_tracker, trace_header, track_sequence
-from tracker_core.trace import FrameTrace, TraceHeader, TraceWriter
+from tracker_core.peers import SingleObjectTracker, make_peer
+from tracker_core.runner import create_tracker, trace_header
+from tracker_core.trace import FrameTrace, Timings, TraceHeader, TraceWriter
 from tracker_core.tracker import TIMRTracker
 
 log = logging.getLogger(__name__)
@@ -173,6 +178,9 @@ class RunManager:
 
     def _track(self, run: RunRecord, job: _Job, video: VideoRecord) -> tuple[str, str | None]:
         """Track the run's frames; (final status, error)."""
+        options = self._store.get_run_options(run.id) or RunOptions(
+            run.id, "timr-mt" if run.mode == "mt" else "timr-st", "forward"
+        )
         weights: Path | str | None = None  # None: the shipped model
         if run.weights == RANDOM:
             weights = RANDOM
@@ -182,30 +190,40 @@ class RunManager:
                 return "failed", f"weights {run.weights!r} are no longer in the weights folder"
         sequence = open_sequence(self._data, video)
         try:
-            setup = create_tracker(run.mode, weights, run.seed, self._settings.tracker_params)
+            stepper, header = _make_stepper(options, run, weights, self._settings, video)
             trace = self._data.trace_path(run.id)
             boxes: list[tuple[float, float, float, float]] = []
             start, box = run.start_frame, Box.from_xywh(*run.box)
             writer: TraceWriter | None = None
             earlier: list[FrameTrace] = []  # the frames a resume keeps
             if job.resume_from is not None:
-                header, frames = read_run_trace(trace)
-                last = [f for f in frames if f.index == job.resume_from]
-                if header is not None and last:
-                    start, box = job.resume_from, Box.from_array(last[0].box)
-                    earlier = [f for f in frames if f.index < start]
+                old_header, frames = read_run_trace(trace)
+                at = [i for i, f in enumerate(frames) if f.index == job.resume_from]
+                if old_header is not None and at:
+                    header = old_header
+                    start, box = job.resume_from, Box.from_array(frames[at[-1]].box)
+                    earlier = frames[: at[-1]]  # in trace order: forward or backward
                     writer = _rewrite(trace, header, earlier)
                     boxes = [f.box_xywh() for f in earlier]
             if writer is None:
-                header = trace_header(setup, source=f"video:{video.id}", start_frame=start)
+                header = dataclasses.replace(header, start_frame=start)
                 writer = TraceWriter(trace, header)
-            assert header is not None
-            tapped, tap = FrameTap.wrap(sequence)  # the recorder sees the tracker's pixels
-            recording = self.recordings.start_live(run, header, sequence, earlier)
+            indices = run_frames(run, options.direction, len(sequence))
+            todo = [
+                i for i in indices if (i >= start if options.direction == "forward" else i <= start)
+            ]
+            recording: LiveRecording | None = None
+            if isinstance(stepper, _TimrStepper) and options.direction == "forward":
+                # The recorder sees the tracker's pixels (forward TIMR runs only: the
+                # recording's layout and its lazy rebuild read frames forward).
+                tapped, tap = FrameTap.wrap(sequence)
+                recording = self.recordings.start_live(run, header, sequence, earlier)
+                traces = _traces(stepper, tapped, box, todo)
+            else:
+                tap = None
+                traces = _traces(stepper, sequence, box, todo)
             try:
-                completed = self._loop(
-                    run, job, setup.tracker, tapped, box, start, writer, boxes, recording, tap
-                )
+                completed = self._loop(run, job, traces, todo, writer, boxes, recording, tap)
             finally:
                 if recording is not None:
                     recording.finish()  # after the trace is closed: fresh for it
@@ -224,38 +242,182 @@ class RunManager:
         self,
         run: RunRecord,
         job: _Job,
-        tracker: TIMRTracker,
-        sequence: Sequence,
-        box: Box,
-        start: int,
+        traces: Iterator[FrameTrace],
+        todo: list[int],
         writer: TraceWriter,
         boxes: list[tuple[float, float, float, float]],
         recording: LiveRecording | None = None,
         tap: FrameTap | None = None,
     ) -> bool:
-        """The per-frame loop; True when every frame was tracked."""
-        end = run.end_frame
+        """The per-frame loop; True when every frame in ``todo`` was tracked."""
         t_tracking: float | None = None
         tracked = 0
+        last = todo[-1] if todo else None
         with writer:
-            for ft in track_sequence(tracker, sequence, box, start, end - start):
-                writer.write(ft)  # the trace first: it is the source of truth
-                if recording is not None:
-                    recording.log(ft, None if tap is None else tap.image(ft.index))
-                boxes.append(ft.box_xywh())
-                now = time.perf_counter()
-                if t_tracking is None:
-                    t_tracking = now  # the initialisation frame is training, not tracking
-                else:
-                    tracked += 1
-                fps = tracked / (now - t_tracking) if tracked and now > t_tracking else None
-                self._store.update_run(
-                    run.id, frames_done=ft.index - run.start_frame + 1, last_frame=ft.index, fps=fps
-                )
-                self._hub.publish(run.id, frame_events(ft, run))
-                if job.stop.is_set():
-                    return ft.index + 1 >= end
+            try:
+                for ft in traces:
+                    writer.write(ft)  # the trace first: it is the source of truth
+                    if recording is not None:
+                        recording.log(ft, None if tap is None else tap.image(ft.index))
+                    boxes.append(ft.box_xywh())
+                    now = time.perf_counter()
+                    if t_tracking is None:
+                        t_tracking = now  # the initialisation frame is training, not tracking
+                    else:
+                        tracked += 1
+                    fps = tracked / (now - t_tracking) if tracked and now > t_tracking else None
+                    self._store.update_run(
+                        run.id,
+                        frames_done=abs(ft.index - run.start_frame) + 1,
+                        last_frame=ft.index,
+                        fps=fps,
+                    )
+                    self._hub.publish(run.id, frame_events(ft, run))
+                    if job.stop.is_set():
+                        return ft.index == last
+            finally:
+                close = getattr(traces, "close", None)
+                if close is not None:
+                    close()
         return True
+
+
+def run_frames(run: RunRecord, direction: Direction, n_frames: int) -> list[int]:
+    """The frame indices a run covers, in tracking order (cut to the video)."""
+    if direction == "forward":
+        return list(range(run.start_frame, min(n_frames, run.start_frame + run.frames_total)))
+    return list(range(run.start_frame, max(-1, run.start_frame - run.frames_total), -1))
+
+
+#: Frames a backward pass decodes at a time (forward, then hands out reversed): at
+#: 640x480 that is ~55 MB of RGB, and a video is decoded once instead of seeking per frame.
+REVERSE_CHUNK = 60
+
+
+def ordered_frames(sequence: Sequence, indices: list[int]) -> Iterator[tuple[int, np.ndarray]]:
+    """``(index, frame)`` for consecutive ``indices`` (ascending or descending by one).
+
+    Ascending decodes straight through; descending decodes ``REVERSE_CHUNK`` frames at a
+    time forward and yields them last first, so the tracker sees the video reversed while
+    every frame keeps its own index."""
+    if not indices:
+        return
+    if len(indices) == 1 or indices[1] > indices[0]:
+        frames = sequence.iter_frames(indices[0])
+        try:
+            for want, (index, frame) in zip(indices, frames, strict=False):
+                if index != want:
+                    raise RuntimeError(f"decoder gave frame {index} for {want}")
+                yield index, frame
+        finally:
+            frames.close()
+        return
+    hi = indices[0]
+    lo_all = indices[-1]
+    while hi >= lo_all:
+        lo = max(lo_all, hi - REVERSE_CHUNK + 1)
+        chunk: list[tuple[int, np.ndarray]] = []
+        frames = sequence.iter_frames(lo)
+        try:
+            for index, frame in frames:
+                if index > hi:
+                    break
+                chunk.append((index, frame))
+        finally:
+            frames.close()
+        if [i for i, _ in chunk] != list(range(lo, hi + 1)):
+            raise RuntimeError(f"could not decode frames {lo}..{hi}")
+        yield from reversed(chunk)
+        hi = lo - 1
+
+
+class _TimrStepper:
+    def __init__(self, tracker: TIMRTracker) -> None:
+        self.tracker = tracker
+
+    def init(self, frame: np.ndarray, box: Box, index: int) -> FrameTrace:
+        return self.tracker.initialize(frame, box, index)
+
+    def step(self, frame: np.ndarray, index: int) -> FrameTrace:
+        return self.tracker.track(frame, index)
+
+
+class _PeerStepper:
+    """A :mod:`tracker_core.peers` tracker (OpenCV's CSRT) writing the same trace records
+    as TIMR: no iterations, the peer's own score as confidence (NaN without one), never
+    ``failed`` (a lost OpenCV tracker keeps its last box)."""
+
+    def __init__(self, peer: SingleObjectTracker) -> None:
+        self.peer = peer
+        self._box = np.zeros(4)
+
+    def init(self, frame: np.ndarray, box: Box, index: int) -> FrameTrace:
+        t0 = time.perf_counter()
+        self.peer.initialize(frame, np.asarray(box.to_xywh(), dtype=np.float64))
+        self._box = box.to_array()
+        return self._trace(index, self._box, self._box, 1.0, time.perf_counter() - t0)
+
+    def step(self, frame: np.ndarray, index: int) -> FrameTrace:
+        result = self.peer.track(frame)
+        x, y, w, h = (float(v) for v in result.box_xywh)
+        box = np.array([x + w / 2, y + h / 2, w, h], dtype=np.float64)
+        conf = float("nan") if result.confidence is None else float(result.confidence)
+        start, self._box = self._box, box
+        return self._trace(index, start, box, conf, result.seconds)
+
+    @staticmethod
+    def _trace(
+        index: int, start: np.ndarray, box: np.ndarray, conf: float, seconds: float
+    ) -> FrameTrace:
+        return FrameTrace(
+            index=index,
+            start_box=start.copy(),
+            iterations=(),
+            box=box.copy(),
+            confidence=conf,
+            failed=False,
+            timings=Timings(total=seconds),
+        )
+
+
+def _make_stepper(
+    options: RunOptions,
+    run: RunRecord,
+    weights: Path | str | None,
+    settings: Settings,
+    video: VideoRecord,
+) -> tuple[_TimrStepper | _PeerStepper, TraceHeader]:
+    source = f"video:{video.id}"
+    if options.direction == "backward":
+        source += " (backward)"
+    if options.tracker in ("timr-mt", "timr-st"):
+        mode: Mode = "mt" if options.tracker == "timr-mt" else "st"
+        setup = create_tracker(mode, weights, run.seed, settings.tracker_params)
+        return _TimrStepper(setup.tracker), trace_header(setup, source, run.start_frame)
+    peer = make_peer(options.tracker, seed=run.seed)
+    header = TraceHeader(
+        mode=options.tracker,
+        action_names=(),
+        group_names=(),
+        params={},
+        model={"tracker": options.tracker, "opencv": cv2.__version__},
+        seed=run.seed,
+        source=source,
+        start_frame=run.start_frame,
+    )
+    return _PeerStepper(peer), header
+
+
+def _traces(
+    stepper: _TimrStepper | _PeerStepper, sequence: Sequence, box: Box, indices: list[int]
+) -> Iterator[FrameTrace]:
+    """Initialise on ``indices[0]`` with ``box``, then one trace per frame in order."""
+    frames = ordered_frames(sequence, indices)
+    try:
+        for n, (index, frame) in enumerate(frames):
+            yield stepper.init(frame, box, index) if n == 0 else stepper.step(frame, index)
+    finally:
+        frames.close()
 
 
 def _rewrite(path: Path, header: TraceHeader, frames: list[FrameTrace]) -> TraceWriter:

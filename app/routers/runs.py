@@ -10,7 +10,15 @@ from fastapi import APIRouter, Header, Path, Query, Response
 from fastapi.concurrency import run_in_threadpool
 from fastapi.responses import StreamingResponse
 
-from app.db import RESUMABLE, AnnotationRecord, RunRecord, VideoRecord
+from app.db import (
+    RESUMABLE,
+    AnnotationRecord,
+    Direction,
+    RunOptions,
+    RunRecord,
+    Tracker,
+    VideoRecord,
+)
 from app.deps import Services, ServicesDep
 from app.errors import ApiError
 from app.events import EventLog, history, stream
@@ -53,8 +61,11 @@ def _queue_run(
     weights: str,
     frames_total: int,
     parent_id: str | None = None,
+    tracker: Tracker | None = None,
+    direction: Direction = "forward",
 ) -> RunRecord:
-    """Insert a queued run and hand it to the workers (on the event loop)."""
+    """Insert a queued run and hand it to the workers (on the event loop). ``tracker``
+    (None: TIMR in ``mode``) and ``direction`` go to the run's options row."""
     if services.store.count_runs("queued") >= MAX_QUEUED:
         raise ApiError(429, f"{MAX_QUEUED} runs are already queued; wait or cancel some")
     run = RunRecord(
@@ -78,6 +89,9 @@ def _queue_run(
         finished_at=None,
     )
     services.store.add_run(run)
+    if tracker is not None or direction != "forward":
+        default: Tracker = "timr-st" if mode == "st" else "timr-mt"
+        services.store.put_run_options(RunOptions(run.id, tracker or default, direction))
     services.hub.open(run.id)
     services.runs.submit(run.id)
     return run
@@ -95,8 +109,14 @@ async def create_run(body: RunCreate, services: ServicesDep) -> RunOut:
         body.seed,
         body.weights,
         body.max_frames,
+        body.tracker,
+        body.direction,
     )
-    return RunOut.from_record(run)
+    return _out(services, run)
+
+
+def _out(services: Services, run: RunRecord) -> RunOut:
+    return RunOut.from_record(run, services.store.get_run_options(run.id))
 
 
 def start_run(
@@ -108,17 +128,23 @@ def start_run(
     seed: int = 0,
     weights: str | None = None,
     max_frames: int | None = None,
+    tracker: Tracker | None = None,
+    direction: Direction = "forward",
 ) -> RunRecord:
     """Validate and queue a run (``POST /api/runs``; the viser debugger calls it too).
-    Call on the event loop; raises :class:`ApiError` for bad input."""
+    Call on the event loop; raises :class:`ApiError` for bad input. A ``timr-*`` tracker
+    sets the mode; a backward run tracks from ``start_frame`` down to frame 0."""
     video = require_video(services, video_id)
     check_frame(start_frame, video, "start_frame")
     checked = check_box(box, video)
-    total = video.frames - start_frame
+    if tracker in ("timr-mt", "timr-st"):
+        mode = "mt" if tracker == "timr-mt" else "st"
+    total = video.frames - start_frame if direction == "forward" else start_frame + 1
     if max_frames is not None:
         total = min(total, max_frames)
+    weights = _weights(services, weights)
     return _queue_run(
-        services, video, start_frame, checked, mode, seed, _weights(services, weights), total
+        services, video, start_frame, checked, mode, seed, weights, total, None, tracker, direction
     )
 
 
@@ -134,12 +160,12 @@ def list_runs(
 ) -> list[RunOut]:
     """Runs, newest first."""
     runs = services.store.list_runs(video_id=video_id, status=status, limit=limit)
-    return [RunOut.from_record(r) for r in runs]
+    return [_out(services, r) for r in runs]
 
 
 @router.get("/{run_id}", response_model=RunOut, responses=_ERRORS)
 def get_run(run_id: RunId, services: ServicesDep) -> RunOut:
-    return RunOut.from_record(require_run(services, run_id))
+    return _out(services, require_run(services, run_id))
 
 
 @router.delete("/{run_id}", status_code=204, responses=_ERRORS)
@@ -161,7 +187,7 @@ async def cancel_run(run_id: RunId, services: ServicesDep) -> RunOut:
     if run.status in ("done", "failed"):
         raise ApiError(409, f"run {run_id} has already finished ({run.status})")
     stopped = services.runs.request_stop(run_id, "cancel")
-    return RunOut.from_record(stopped or require_run(services, run_id))
+    return _out(services, stopped or require_run(services, run_id))
 
 
 @router.post("/{run_id}/resume", response_model=RunOut, responses={**_ERRORS, **_CONFLICT})
@@ -174,7 +200,7 @@ async def resume_run(run_id: RunId, services: ServicesDep) -> RunOut:
         raise ApiError(409, f"only {' or '.join(RESUMABLE)} runs resume; this one is {run.status}")
     header, frames = await run_in_threadpool(read_run_trace, services.data.trace_path(run_id))
     resume_from = frames[-1].index if header is not None and frames else None
-    before = [f for f in frames if resume_from is not None and f.index < resume_from]
+    before = frames[:-1] if resume_from is not None else []  # trace order: either direction
     resumed = services.store.update_run(
         run_id,
         status="queued",
@@ -186,14 +212,16 @@ async def resume_run(run_id: RunId, services: ServicesDep) -> RunOut:
     assert resumed is not None
     services.hub.open(run_id, history(before, resumed))
     services.runs.submit(run_id, resume_from)
-    return RunOut.from_record(resumed)
+    return _out(services, resumed)
 
 
 @router.post("/{run_id}/rerun", status_code=201, response_model=RunOut, responses=_ERRORS)
 async def rerun(run_id: RunId, services: ServicesDep) -> RunOut:
-    """A new run with the same video, start frame, box, mode, seed and weights."""
+    """A new run with the same video, start frame, box, mode, seed, weights, tracker and
+    direction."""
     run = require_run(services, run_id)
     video = require_video(services, run.video_id)
+    options = services.store.get_run_options(run.id)
     new = _queue_run(
         services,
         video,
@@ -204,8 +232,10 @@ async def rerun(run_id: RunId, services: ServicesDep) -> RunOut:
         _weights(services, run.weights),
         run.frames_total,
         parent_id=run.id,
+        tracker=None if options is None else options.tracker,
+        direction="forward" if options is None else options.direction,
     )
-    return RunOut.from_record(new)
+    return _out(services, new)
 
 
 @router.post("/{run_id}/correct", status_code=201, response_model=RunOut, responses=_ERRORS)
@@ -213,7 +243,7 @@ async def correct_run(run_id: RunId, body: AnnotationIn, services: ServicesDep) 
     """Store ``box`` as a user keyframe on ``frame`` and start a new run there (same mode,
     seed, weights), re-initialised on that box. It tracks to the end of the corrected run's
     range, or to the end of the video when the frame lies past it."""
-    return RunOut.from_record(correct(services, run_id, body.frame, body.box))
+    return _out(services, correct(services, run_id, body.frame, body.box))
 
 
 def correct(services: Services, run_id: str, frame: int, box: Sequence[float]) -> RunRecord:
@@ -226,9 +256,27 @@ def correct(services: Services, run_id: str, frame: int, box: Sequence[float]) -
     weights = _weights(services, run.weights)
     keyframe = AnnotationRecord(video.id, frame, checked, time.time())
     services.store.put_annotation(keyframe)
+    options = services.store.get_run_options(run.id)
+    tracker = None if options is None else options.tracker
+    if options is not None and options.direction == "backward":
+        end = run.start_frame - run.frames_total  # one before its last frame
+        total = frame - end if frame > end else frame + 1
+        return _queue_run(
+            services,
+            video,
+            frame,
+            checked,
+            run.mode,
+            run.seed,
+            weights,
+            total,
+            run.id,
+            tracker,
+            "backward",
+        )
     end = run.end_frame if frame < run.end_frame else video.frames
     return _queue_run(
-        services, video, frame, checked, run.mode, run.seed, weights, end - frame, run.id
+        services, video, frame, checked, run.mode, run.seed, weights, end - frame, run.id, tracker
     )
 
 
