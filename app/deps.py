@@ -8,6 +8,7 @@ from typing import Annotated
 
 from fastapi import Depends, Request
 
+from app.annotation.state import AnnotationManager
 from app.db import Store
 from app.errors import ApiError
 from app.events import EventHub
@@ -28,6 +29,7 @@ class Services:
     hub: EventHub
     runs: RunManager
     viser_url: str | None = None  # set by the viser integration when it runs
+    annotation: AnnotationManager = field(default_factory=AnnotationManager)  # app.annotation
     _uploads: int = 0
     _upload_lock: threading.Lock = field(default_factory=threading.Lock)
 

@@ -28,7 +28,7 @@ from app.errors import install_handlers
 from app.events import EventHub
 from app.jobs import RunManager
 from app.media import FrameServer, open_video_checked
-from app.routers import health, recording, runs, videos
+from app.routers import annotation, health, recording, runs, videos
 from app.security import GuardMiddleware
 from app.settings import Settings, get_settings
 from app.storage import DataDir, new_id
@@ -153,6 +153,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     app.include_router(health.router)
     app.include_router(videos.router)
     app.include_router(runs.router)
+    app.include_router(annotation.router)  # the segment workflow (app.annotation)
     app.include_router(recording.router)  # .rrd downloads, /rerun/ viewer, run pages
     _mount_static(app, settings)
     return app

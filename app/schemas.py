@@ -7,7 +7,7 @@ from typing import Annotated, Literal
 
 from pydantic import BaseModel, ConfigDict, Field
 
-from app.db import AnnotationRecord, RunRecord, RunStatus, VideoRecord
+from app.db import AnnotationRecord, RunOptions, RunRecord, RunStatus, VideoRecord
 from app.storage import ID_PATTERN
 
 Id = Annotated[str, Field(pattern=ID_PATTERN, description="a server-made id")]
@@ -23,6 +23,7 @@ BoxXYWH = Annotated[
 ]
 FrameIndex = Annotated[int, Field(ge=0, le=10_000_000)]
 Seed = Annotated[int, Field(ge=0, le=2**32 - 1)]
+TrackerName = Literal["timr-mt", "timr-st", "csrt"]
 
 
 class _Strict(BaseModel):
@@ -69,17 +70,32 @@ class RunCreate(_Strict):
     max_frames: Annotated[int, Field(ge=1, le=10_000_000)] | None = Field(
         None, description="track at most this many frames (the start frame included)"
     )
+    tracker: TrackerName | None = Field(
+        None,
+        description='"timr-mt", "timr-st" (TIMR in that mode: overrides mode) or "csrt" '
+        "(OpenCV's CSRT through tracker_core.peers); null: TIMR in ``mode``",
+    )
+    direction: Literal["forward", "backward"] = Field(
+        "forward",
+        description="backward: track from start_frame down to frame 0 (the frames fed to "
+        "the tracker in reverse; boxes keep their frame indices)",
+    )
 
 
 class RunOut(BaseModel):
     id: str
+    tracker: TrackerName = "timr-mt"
+    direction: Literal["forward", "backward"] = "forward"
     video_id: str
     status: RunStatus
     mode: Literal["mt", "st"]
     seed: int
     weights: str
     start_frame: int
-    end_frame: int = Field(description="one past the last frame the run covers when complete")
+    end_frame: int = Field(
+        description="one past the last frame the run covers when complete (backward runs: "
+        "one before it)"
+    )
     box: list[float]
     frames_total: int
     frames_done: int
@@ -96,8 +112,13 @@ class RunOut(BaseModel):
     model_config = ConfigDict(from_attributes=True)  # RunRecord, incl. its properties
 
     @classmethod
-    def from_record(cls, r: RunRecord) -> RunOut:
-        return cls.model_validate(r)
+    def from_record(cls, r: RunRecord, options: RunOptions | None = None) -> RunOut:
+        out = cls.model_validate(r)
+        out.tracker = options.tracker if options else ("timr-st" if r.mode == "st" else "timr-mt")
+        if options is not None and options.direction == "backward":
+            out.direction = "backward"
+            out.end_frame = r.start_frame - r.frames_total  # one before the last frame
+        return out
 
 
 class BoxesOut(BaseModel):
@@ -127,7 +148,8 @@ class AnnotationOut(BaseModel):
 class TrackEntryOut(BaseModel):
     frame: int
     box: list[float]
-    source: str
+    source: Literal["user", "forward", "backward", "merged", "interpolated"]
+    run: str | None = None
 
 
 class TrackOut(BaseModel):
@@ -137,3 +159,96 @@ class TrackOut(BaseModel):
     height: int
     box_format: str
     track: list[TrackEntryOut]
+
+
+# --------------------------------------------------------------------------- annotation
+# The segment workflow (app.annotation, app.routers.annotation).
+
+Revision = Annotated[
+    int | None,
+    Field(
+        ge=0,
+        description="the workflow revision this edit was made against: 409 if the video's "
+        "keyframes changed since (null: no check)",
+    ),
+]
+
+
+class KeyframeIn(_Strict):
+    frame: FrameIndex
+    box: BoxXYWH
+    expected_revision: Revision = None
+
+
+class KeyframeMove(_Strict):
+    frame: FrameIndex | None = Field(None, description="move the keyframe to this frame")
+    box: BoxXYWH | None = Field(None, description="and/or give it this box")
+    expected_revision: Revision = None
+
+
+class WorkflowIn(_Strict):
+    tracker: TrackerName | None = None
+    seed: Seed | None = None
+    weights: Annotated[str, Field(max_length=64)] | None = None
+
+
+class WorkflowOut(BaseModel):
+    video_id: str
+    tracker: TrackerName
+    seed: int
+    weights: str
+    revision: int
+
+
+class SegmentOut(BaseModel):
+    id: str
+    start_frame: int = Field(description="its first keyframe (-1: none, the video's head)")
+    end_frame: int = Field(description="its last keyframe (the frame count: the tail)")
+    start_box: list[float] | None
+    end_box: list[float] | None
+    method: Literal["track", "interpolate"]
+    tracker: TrackerName
+    state: Literal[
+        "queued", "running", "done", "failed", "cancelled", "interrupted", "interpolated"
+    ]
+    forward_run: str | None
+    backward_run: str | None
+    frames_done: int
+    frames_total: int
+    progress: float
+
+
+class SegmentsOut(BaseModel):
+    video_id: str
+    revision: int
+    busy: bool = Field(description="some segment is queued or running")
+    segments: list[SegmentOut]
+
+
+class SegmentPatch(_Strict):
+    method: Literal["track", "interpolate"] | None = None
+    tracker: TrackerName | None = None
+
+
+class EditOut(BaseModel):
+    video_id: str
+    revision: int
+    keyframes: list[AnnotationOut]
+    retracked: list[SegmentOut] = Field(description="the segments this edit made afresh")
+
+
+class ReviewItemOut(BaseModel):
+    frame: int
+    score: float
+    reasons: list[str]
+    first: int = Field(description="the stretch of flagged frames this item stands for")
+    last: int
+    box: list[float]
+    source: str
+
+
+class ReviewOut(BaseModel):
+    video_id: str
+    revision: int
+    busy: bool = Field(description="some segment is still being tracked: the list will change")
+    items: list[ReviewItemOut]

@@ -1,11 +1,13 @@
 """A video's annotation track: user keyframes merged with tracked boxes, and its exports.
 
-Merge rule, per frame: a user keyframe (``POST /api/videos/{id}/annotations`` or a
-correction) wins; otherwise the box of the most recently *created* run that traced that
-frame (a run covers the frames its trace holds, so a cancelled or still running run
-counts for the frames it reached); otherwise the frame has no box. A correction creates a
-run from the corrected frame on, so it takes over from there, while earlier frames keep the
-earlier run's boxes.
+A video in the segment workflow (``/api/videos/{id}/keyframes``) gets its track from
+:mod:`app.annotation` (forward and backward passes merged per segment, or interpolated).
+Otherwise the older rule applies, per frame: a user keyframe
+(``POST /api/videos/{id}/annotations`` or a correction) wins; otherwise the box of the
+most recently *created* run that traced that frame (a run covers the frames its trace
+holds, so a cancelled or still running run counts for the frames it reached); otherwise
+the frame has no box. A correction creates a run from the corrected frame on, so it takes
+over from there, while earlier frames keep the earlier run's boxes.
 
 Formats (boxes are the core's continuous 0-based pixels unless said otherwise):
 
@@ -13,10 +15,12 @@ Formats (boxes are the core's continuous 0-based pixels unless said otherwise):
   written by :func:`tracker_core.datasets.write_otb_boxes`); ``nan,nan,nan,nan`` where a
   frame has no box.
 - ``got10k``: one line per frame, ``x,y,w,h`` 0-based, comma-separated; ``nan`` rows too.
-- ``csv``: header ``frame,x,y,w,h,source``, one row per frame that has a box (0-based);
-  source is ``user`` or ``run:<id>``.
+- ``csv``: header ``frame,x,y,w,h,source,run``, one row per frame that has a box
+  (0-based); ``source`` is where the box came from: ``user`` (a keyframe), ``forward`` /
+  ``backward`` (one tracker pass, its id in ``run``), ``merged`` (the forward and backward
+  passes cross-faded) or ``interpolated``; ``run`` is empty when no single run made it.
 - ``json``: ``{"video_id", "frames", "width", "height", "track": [{"frame", "box",
-  "source"}]}`` for the frames that have a box.
+  "source", "run"}]}`` for the frames that have a box (``run`` null as above).
 """
 
 from __future__ import annotations
@@ -27,7 +31,7 @@ import json
 import logging
 import os
 import tempfile
-from collections.abc import Iterable
+from collections.abc import Iterable, Mapping
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Literal
@@ -57,7 +61,8 @@ SUFFIXES = {"otb": "otb.txt", "got10k": "got10k.txt", "csv": "csv", "json": "jso
 class TrackEntry:
     frame: int
     box: XYWH
-    source: str  # "user" or "run:<id>"
+    source: str  # user | forward | backward | merged | interpolated
+    run: str | None = None  # the run a forward/backward box came from
 
 
 def read_run_trace(path: Path) -> tuple[TraceHeader | None, list[FrameTrace]]:
@@ -88,13 +93,17 @@ def merge_track(
     annotations: Iterable[AnnotationRecord],
     runs: Iterable[RunRecord],
     data: DataDir,
+    directions: Mapping[str, str] | None = None,
 ) -> list[TrackEntry]:
-    """The merged track (see the module doc), one entry per frame that has a box."""
+    """The merged track (see the module doc), one entry per frame that has a box.
+    ``directions``: run id -> ``forward``/``backward`` (the source label; default forward)."""
     track: dict[int, TrackEntry] = {}
+    directions = directions or {}
     for run in sorted(runs, key=lambda r: (r.created_at, r.id)):
+        source = directions.get(run.id, "forward")
         for frame, box in traced_boxes(data.trace_path(run.id)).items():
             if 0 <= frame < video.frames:
-                track[frame] = TrackEntry(frame, box, f"run:{run.id}")
+                track[frame] = TrackEntry(frame, box, source, run.id)
     for ann in annotations:
         if 0 <= ann.frame < video.frames:
             track[ann.frame] = TrackEntry(ann.frame, ann.box, "user")
@@ -136,9 +145,9 @@ def export(track: list[TrackEntry], video: VideoRecord, fmt: TrackFormat, tmp: P
     if fmt == "csv":
         buf = io.StringIO()
         writer = csv.writer(buf, lineterminator="\n")
-        writer.writerow(["frame", "x", "y", "w", "h", "source"])
+        writer.writerow(["frame", "x", "y", "w", "h", "source", "run"])
         for e in track:
-            writer.writerow([e.frame, *(repr(float(v)) for v in e.box), e.source])
+            writer.writerow([e.frame, *(repr(float(v)) for v in e.box), e.source, e.run or ""])
         return buf.getvalue().encode()
     body = {
         "video_id": video.id,
@@ -146,6 +155,8 @@ def export(track: list[TrackEntry], video: VideoRecord, fmt: TrackFormat, tmp: P
         "width": video.width,
         "height": video.height,
         "box_format": "xywh, 0-based continuous pixels",
-        "track": [{"frame": e.frame, "box": list(e.box), "source": e.source} for e in track],
+        "track": [
+            {"frame": e.frame, "box": list(e.box), "source": e.source, "run": e.run} for e in track
+        ],
     }
     return json.dumps(body, allow_nan=False).encode()

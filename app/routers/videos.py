@@ -8,6 +8,7 @@ from typing import Annotated, Any
 from fastapi import APIRouter, Path, Query, Request, Response
 from fastapi.concurrency import run_in_threadpool
 
+from app.annotation.manager import video_track
 from app.db import AnnotationRecord, VideoRecord
 from app.deps import ServicesDep
 from app.errors import ApiError, not_found
@@ -15,7 +16,7 @@ from app.media import display_name, receive_upload, validate_upload
 from app.schemas import AnnotationIn, AnnotationOut, TrackOut, VideoOut
 from app.settings import SettingsDep
 from app.storage import ID_PATTERN, new_id
-from app.tracks import MEDIA_TYPES, SUFFIXES, TrackFormat, export, merge_track
+from app.tracks import MEDIA_TYPES, SUFFIXES, TrackFormat, export
 from app.validation import check_box, check_frame, require_video
 
 router = APIRouter(prefix="/api/videos", tags=["videos"])
@@ -195,15 +196,11 @@ def get_track(
     format: Annotated[TrackFormat, Query(description="otb | got10k | csv | json")] = "json",
 ) -> Response:
     """The video's annotation track, as a downloadable file: user keyframes win over
-    tracked boxes, and on each frame the most recently created run that traced it wins.
-    See :mod:`app.tracks` for the formats."""
+    tracked boxes; in the segment workflow each segment's passes are merged (or
+    interpolated), otherwise the most recently created run that traced a frame wins. Each
+    frame's ``source`` (csv, json) says which. See :mod:`app.tracks` for the formats."""
     video = require_video(services, video_id)
-    track = merge_track(
-        video,
-        services.store.list_annotations(video_id),
-        services.store.list_runs(video_id=video_id, limit=1_000_000),
-        services.data,
-    )
+    track = video_track(services, video)  # the segment workflow's, or the older rule
     body = export(track, video, format, services.data.tmp)
     filename = f"{video_id}_track.{SUFFIXES[format]}"
     return Response(

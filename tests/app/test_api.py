@@ -162,10 +162,11 @@ def test_track_exports_parse_back(client, video, finished, tmp_path):
     np.testing.assert_allclose(read_boxes(got, one_based=False), expected)
     r, _ = _track(client, video["id"], "csv", tmp_path)
     rows = list(csv.DictReader(io.StringIO(r.text)))
-    assert list(rows[0]) == ["frame", "x", "y", "w", "h", "source"]
+    assert list(rows[0]) == ["frame", "x", "y", "w", "h", "source", "run"]
     assert [int(row["frame"]) for row in rows] == list(range(N))
     np.testing.assert_allclose([[float(row[k]) for k in "xywh"] for row in rows], expected)
-    assert rows[4]["source"] == "user" and rows[3]["source"] == f"run:{finished['run']['id']}"
+    assert rows[4]["source"] == "user" and rows[3]["source"] == "forward"
+    assert rows[3]["run"] == finished["run"]["id"] and rows[4]["run"] == ""
     r, _ = _track(client, video["id"], "json", tmp_path)
     body = r.json()
     assert body["frames"] == N and len(body["track"]) == N
@@ -186,9 +187,9 @@ def test_correction_stores_keyframe_and_reruns_from_there(client, video, finishe
     anns = client.get(f"/api/videos/{video['id']}/annotations").json()
     assert [(a["frame"], a["box"]) for a in anns] == [(8, key)]
     track = client.get(f"/api/videos/{video['id']}/track?format=json").json()["track"]
-    sources = [e["source"] for e in track]
-    assert sources[:8] == [f"run:{run_id}"] * 8
-    assert sources[8] == "user" and sources[9:] == [f"run:{new['id']}"] * 3
+    sources = [(e["source"], e["run"]) for e in track]
+    assert sources[:8] == [("forward", run_id)] * 8
+    assert sources[8] == ("user", None) and sources[9:] == [("forward", new["id"])] * 3
     new_boxes = client.get(f"/api/runs/{new['id']}/boxes").json()
     assert new_boxes["start_frame"] == 8 and new_boxes["boxes"][0] == key
     assert client.delete(f"/api/videos/{video['id']}/annotations/8").status_code == 204

@@ -1,0 +1,125 @@
+"""The segment workflow's pure parts: the merge rule on crafted passes, interpolation
+against hand-computed boxes, the review list, and the segments keyframes imply."""
+
+from __future__ import annotations
+
+import math
+
+import pytest
+
+from app.annotation.manager import wanted_segments
+from app.annotation.merge import PassBox, hold, interpolate, iou, merge_passes
+from app.annotation.review import review_list
+from app.db import AnnotationRecord
+
+NAN = float("nan")
+
+
+def _p(x: float, conf: float = NAN, **kw) -> PassBox:
+    return PassBox((x, 10.0, 20.0, 20.0), conf, **kw)
+
+
+def test_interpolation_matches_hand_computed_boxes():
+    out = interpolate(10, (0.0, 0.0, 10.0, 20.0), 14, (40.0, 8.0, 30.0, 20.0))
+    assert sorted(out) == [11, 12, 13]
+    assert out[11].box == (10.0, 2.0, 15.0, 20.0)
+    assert out[12].box == (20.0, 4.0, 20.0, 20.0)
+    assert out[13].box == (30.0, 6.0, 25.0, 20.0)
+    assert {e.source for e in out.values()} == {"interpolated"}
+    assert interpolate(3, (0, 0, 1, 1), 4, (5, 5, 1, 1)) == {}
+    held = hold(7, (1.0, 2.0, 3.0, 4.0), 10)
+    assert sorted(held) == [8, 9] and held[9].box == (1.0, 2.0, 3.0, 4.0)
+
+
+def test_iou():
+    assert iou((0, 0, 10, 10), (0, 0, 10, 10)) == 1.0
+    assert iou((0, 0, 10, 10), (5, 0, 10, 10)) == pytest.approx(50 / 150)
+    assert iou((0, 0, 10, 10), (20, 0, 10, 10)) == 0.0
+
+
+def test_agreeing_passes_cross_fade_by_distance_to_each_keyframe():
+    # a = 0, b = 4: t = 1/4, 2/4, 3/4; forward at x = 100, backward at x = 104 (IoU > 0.5)
+    fwd = {f: _p(100.0) for f in (1, 2, 3)}
+    bwd = {f: _p(104.0) for f in (1, 2, 3)}
+    out = merge_passes(0, 4, fwd, bwd)
+    assert [out[f].box[0] for f in (1, 2, 3)] == [101.0, 102.0, 103.0]
+    assert {e.source for e in out.values()} == {"merged"}
+
+
+def test_disagreement_switches_once_at_the_middle_without_confidence():
+    # Frames 1..9 between keyframes 0 and 10; the passes never overlap.
+    fwd = {f: _p(0.0) for f in range(1, 10)}
+    bwd = {f: _p(100.0) for f in range(1, 10)}
+    out = merge_passes(0, 10, fwd, bwd)
+    sources = [out[f].source for f in range(1, 10)]
+    # the nearer keyframe's pass: forward on 1..5 (t <= 0.5 ties keep forward), backward after
+    assert sources == ["forward"] * 5 + ["backward"] * 4
+    assert out[3].box == fwd[3].box and out[8].box == bwd[8].box
+
+
+def test_disagreement_switch_follows_confidence_when_both_passes_have_one():
+    # Forward is confident up to frame 7, then lost; backward is lost before frame 7.
+    fwd = {f: _p(0.0, 0.9 if f <= 7 else 0.1) for f in range(1, 10)}
+    bwd = {f: _p(100.0, 0.8 if f > 7 else 0.2) for f in range(1, 10)}
+    out = merge_passes(0, 10, fwd, bwd)
+    assert [out[f].source for f in range(1, 10)] == ["forward"] * 7 + ["backward"] * 2
+
+
+def test_merge_mixes_rules_per_stretch_and_takes_lone_passes():
+    # agree on 1-2, disagree on 3-6, forward only on 7 (backward not there yet)
+    fwd = {1: _p(0.0), 2: _p(0.0), 3: _p(0.0), 4: _p(0.0), 5: _p(0.0), 6: _p(0.0), 7: _p(0.0)}
+    bwd = {1: _p(2.0), 2: _p(2.0), 3: _p(90.0), 4: _p(90.0), 5: _p(90.0), 6: _p(90.0)}
+    out = merge_passes(0, 8, fwd, bwd)
+    assert out[1].source == out[2].source == "merged"
+    assert [out[f].source for f in (3, 4, 5, 6)] == ["forward", "forward", "backward", "backward"]
+    assert out[7].source == "forward"
+    # the head (no keyframe before) and tail (none after): one pass each
+    assert {e.source for e in merge_passes(-1, 3, {}, {0: _p(1), 1: _p(1), 2: _p(1)}).values()} == {
+        "backward"
+    }
+    tail = merge_passes(5, 9, {6: _p(1), 7: _p(1), 8: _p(1)}, {})
+    assert sorted(tail) == [6, 7, 8] and {e.source for e in tail.values()} == {"forward"}
+
+
+def test_wanted_segments():
+    def k(f, x=1.0):
+        return AnnotationRecord("v", f, (x, 1.0, 5.0, 5.0), 0.0)
+
+    assert wanted_segments([], 10) == []
+    got = wanted_segments([k(4), k(0), k(5), k(9)], 10)
+    assert [(a, b) for a, b, _, _ in got] == [(0, 4), (5, 9)]  # 4-5, 9-end: no frame
+    got = wanted_segments([k(3, 2.0), k(6, 7.0)], 10)
+    assert [(a, b) for a, b, _, _ in got] == [(-1, 3), (3, 6), (6, 10)]
+    assert got[0][2] is None and got[1][2] == (2.0, 1.0, 5.0, 5.0) and got[2][3] is None
+
+
+def test_review_list_ranks_one_item_per_problem():
+    from app.annotation.merge import MergedBox
+
+    track = {f: MergedBox((float(f), 10.0, 20.0, 20.0), "merged") for f in range(20)}
+    track[0] = MergedBox(track[0].box, "user")
+    track[12] = MergedBox((200.0, 10.0, 20.0, 20.0), "forward")  # a jump there and back
+    fwd = {f: _p(float(f), 0.9) for f in range(1, 20)}
+    bwd = {f: _p(float(f), 0.9) for f in range(1, 20)}
+    fwd[12] = _p(200.0, 0.9)
+    for f in (4, 5, 6):  # a stretch of low confidence, worst on 5
+        fwd[f] = _p(float(f), 0.3)
+    fwd[5] = _p(5.0, 0.1)
+    bwd[16] = _p(80.0, 0.9)  # the passes disagree on 16
+    fwd[18] = _p(18.0, 0.9, redetected=True)
+    items = review_list(track, fwd, bwd, {0})
+    by_frame = {i.frame: i for i in items}
+    assert sorted(by_frame) == [5, 12, 16, 18]
+    assert (by_frame[5].first, by_frame[5].last) == (4, 6)
+    assert by_frame[5].reasons == ("low_confidence",)
+    assert by_frame[5].score == pytest.approx(0.5 + 0.5 * 0.4 / 0.5)
+    assert "jump" in by_frame[12].reasons and "disagreement" in by_frame[12].reasons
+    assert by_frame[16].reasons == ("disagreement",)
+    assert by_frame[18].reasons == ("redetection",) and by_frame[18].score == 0.8
+    scores = [i.score for i in items]
+    assert scores == sorted(scores, reverse=True)
+    assert all(math.isfinite(s) and 0 < s <= 1 for s in scores)
+    # keyframes are never listed, and a clean track lists nothing
+    clean = {f: MergedBox((float(f), 10.0, 20.0, 20.0), "merged") for f in range(20)}
+    ok = {f: _p(float(f), 0.9) for f in range(20)}
+    assert review_list(clean, ok, ok, {0}) == []
