@@ -1,27 +1,25 @@
-"""Layer dropping against SGD and freezing, thesis Tables 6.7-6.9 style.
+"""Layer dropping against SGD and freezing at the thesis's schedules, resumable (issue 15).
 
-    python bench/layerdrop.py [--configs vgg11:mnist,resnet18:mnist,vgg11:animal,...]
-                              [--epochs E] [--warmup W] [--max-train N] [--max-test N]
-                              [--threads 1] [--seed S] [--freeze-rule] [--ablate-median]
-                              [--out out/layerdrop] [--from-json out/layerdrop/bench.json]
+    python bench/layerdrop.py [--out out/layerdrop] [--seeds 0,1,2] [--only vgg11:mnist,...]
+                              [--tiers main,r50,full,timr] [--tables-only] [--max-hours H]
 
-For every model:data configuration the strategies run back to back in this process, from
-the same initial weights (seed), on the same data, epochs and shuffles, with the same
-torch thread count, in the order sgd, drop, freeze: ``freeze`` replays drop's
-``dropped_at`` (the same layers frozen at the same epochs) unless ``--freeze-rule`` asks
-it to decide by itself with the same rule; either way it gathers the same per-layer
-gradient statistics as ``drop``, so both pay for them. ``--ablate-median`` adds a fourth
-run, dropping without the median rule (eq. 5.4 alone), and a second table.
+The protocol (thesis 6.4.2, sized down for one CPU core; :data:`PROTOCOL`): every
+configuration is a model, a data set, a width, a training subset, a schedule (epochs /
+warm-up / lr steps) and the list of *runs*: ``sgd``, ``drop-<rule>`` for each median-rule
+variant benchmarked (:data:`tracker_core.layerdrop.score.RULES`) and ``freeze-<rule>``,
+which replays that drop run's ``dropped_at`` (the same layers frozen at the same epochs).
+All runs of one configuration and seed start from the same weights, see the same batches
+and use one torch thread. Runs go seed by seed (seed 0 of every configuration, then seed 1,
+...), and within a seed the strategies of one configuration back to back, so the load of a
+shared machine hits them alike; process CPU time is recorded next to wall time and the
+tables use CPU time (``T cpu``), which load changes far less.
 
-Prints one row per configuration: time T (s) and test accuracy A (%) per strategy,
-dT = (T_SGD - T) / T_SGD (thesis eq. 6.2) of freezing and dropping against SGD and of
-dropping against freezing, and the mean forward MMACs per sample over the epochs (Table
-6.9). dT* corrects each run's time for the machine's speed drift between runs, measured
-on the warm-up epochs (identical work in all strategies); dT cpu uses process CPU time
-instead of wall time (runs that recorded it). Writes ``OUT/bench.json`` and, per
-configuration, ``OUT/<model>_<data>.png``: forward MACs, parameters and seconds per epoch.
-The load average of the machine is printed with every configuration: on a shared CPU,
-compare ratios within a row, not absolute times across rows.
+Every finished run is one JSON file under ``OUT/runs/`` (written atomically): a killed
+benchmark continues where it stopped when started again with the same arguments, and
+``--tables-only`` re-prints the tables and plots from whatever runs exist. The tables
+(mean +- std over the seeds present) go to stdout and ``OUT/tables.md``; the per-epoch plots
+(forward MACs, parameters in the forward pass, seconds per epoch with the caching time
+starred, test accuracy) to ``OUT/<config>.png``.
 """
 
 from __future__ import annotations
@@ -29,59 +27,239 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import statistics
 import time
+from collections.abc import Iterator, Sequence
+from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, cast
 
 import torch
 
 from tracker_core.layerdrop.cli import DEFAULT_DATA_ROOT, DEFAULT_LR, make_model, prepare
-from tracker_core.layerdrop.data import DataUnavailable
-from tracker_core.layerdrop.train import TrainConfig, TrainResult, train
+from tracker_core.layerdrop.data import DataSplit, DataUnavailable
+from tracker_core.layerdrop.score import DEFAULT_RULE, RULES, Rule
+from tracker_core.layerdrop.train import Strategy, TrainConfig, train
 
-DEFAULT_CONFIGS = "vgg11:mnist,resnet18:mnist,vgg11:animal,resnet18:animal"
+ABLATION = tuple(f"drop-{r}" for r in RULES)
 
 
-def run_config(model: str, data: str, args: argparse.Namespace) -> dict[str, Any]:
-    split = prepare(model, data, args.data_root, args.max_train, args.max_test)
-    base = dict(
-        epochs=args.epochs,
-        warmup=args.warmup,
-        lr=DEFAULT_LR[model],
-        batch_size=args.batch_size,
-        seed=args.seed,
+@dataclass(frozen=True, slots=True)
+class Config:
+    """One benchmark configuration; ``runs`` in the order they execute per seed."""
+
+    tier: str  # main | r50 | full | timr: what --tiers selects
+    model: str
+    data: str
+    width: float | None  # None: the model's default (cli.default_width)
+    max_train: int
+    max_test: int
+    epochs: int
+    warmup: int
+    lr_steps: tuple[int, ...] = ()
+    batch_size: int = 256  # thesis 6.4.2
+    runs: tuple[str, ...] = ()  # first pass
+    extra_runs: tuple[str, ...] = ()  # second pass (after every configuration's first)
+    seeds: tuple[int, ...] = (0, 1, 2)
+    eval_every: int = 10
+
+    @property
+    def all_runs(self) -> tuple[str, ...]:
+        return self.runs + self.extra_runs
+
+    @property
+    def name(self) -> str:
+        w = "default" if self.width is None else f"{self.width:g}"
+        return f"{self.model}_{self.data}_w{w}_n{self.max_train}_e{self.epochs}-{self.warmup}"
+
+
+CORE_RUNS = ("sgd", f"drop-{DEFAULT_RULE}", f"freeze-{DEFAULT_RULE}")
+#: The main configurations' first pass: the core runs, the literal rule and the ablation.
+MAIN_RUNS = tuple(dict.fromkeys((*CORE_RUNS, "drop-thesis", "drop-none")))
+#: Their second pass, after every configuration's first pass: the other rule variants.
+EXTRA_RUNS = tuple(r for r in ABLATION if r not in MAIN_RUNS)
+MNIST: dict[str, Any] = dict(epochs=60, warmup=5)  # thesis: 60 epochs, 5 warm-up, fixed lr
+ANIMAL: dict[str, Any] = dict(
+    epochs=60, warmup=10, lr_steps=(20,)
+)  # the CIFAR-10 schedule: 60/10, x0.1 @20
+#: What fits ~1.5 h of a shared CPU core (docs/results.md gives the per-epoch costs behind
+#: it). Batches of 48/32/16/8, not the thesis's 256: eq. 5.2 is a statistic over an epoch's
+#: M iterations, identically 0 at M = 1 (measured: ResNet-50, 256 images, batch 256) and
+#: squeezed at M = 2-3; every configuration keeps M = 8 iterations per epoch, at about the
+#: cost per epoch of batch 256.
+PROTOCOL: tuple[Config, ...] = (
+    *(
+        Config(
+            "main",
+            m,
+            d,
+            None,
+            384,
+            1000,
+            batch_size=48,
+            runs=MAIN_RUNS,
+            extra_runs=EXTRA_RUNS,
+            **sched,
+        )
+        for m in ("vgg11", "vgg16", "resnet18")
+        for d, sched in (("mnist", MNIST), ("animal", ANIMAL))
+    ),
+    *(
+        Config("r50", "resnet50", d, None, 256, 1000, batch_size=32, runs=CORE_RUNS, **sched)
+        for d, sched in (("mnist", MNIST), ("animal", ANIMAL))
+    ),
+    Config(
+        "full", "vgg11", "mnist", 1.0, 128, 500, batch_size=16, runs=CORE_RUNS, seeds=(0,), **MNIST
+    ),
+    Config(
+        "timr",
+        "timr",
+        "patches",
+        None,
+        64,
+        500,
+        20,
+        2,
+        batch_size=8,
+        runs=CORE_RUNS,
+        seeds=(0,),
+        eval_every=4,
+    ),
+)
+
+
+# ------------------------------------------------------------------------------ running
+
+
+def run_path(out: Path, config: Config, seed: int, run: str) -> Path:
+    return out / "runs" / f"{config.name}_s{seed}_{run}.json"
+
+
+def schedule_of(out: Path, config: Config, seed: int, run: str) -> dict[str, int]:
+    """The ``dropped_at`` that ``freeze-<rule>`` replays (its drop run ran before it)."""
+    drop = json.loads(run_path(out, config, seed, "drop-" + run.split("-", 1)[1]).read_text())
+    return {str(k): int(v) for k, v in drop["dropped_at"].items()}
+
+
+def train_config(config: Config, run: str, seed: int, out: Path) -> TrainConfig:
+    strategy, _, rule = run.partition("-")
+    return TrainConfig(
+        strategy=cast(Strategy, strategy),
+        epochs=config.epochs,
+        warmup=config.warmup,
+        lr=DEFAULT_LR[config.model],
+        lr_steps=config.lr_steps,
+        batch_size=config.batch_size,
+        seed=seed,
+        rule=cast(Rule, rule or DEFAULT_RULE),
+        schedule=schedule_of(out, config, seed, run) if strategy == "freeze" else None,
+        eval_every=config.eval_every,
+        cache_dir=out / "cache",
     )
-    load_before = os.getloadavg()
-    results: dict[str, TrainResult] = {}
-    runs = ["sgd", "drop", "freeze"] + (["drop_nomedian"] if args.ablate_median else [])
-    for run in runs:
-        strategy = "drop" if run == "drop_nomedian" else run
-        schedule = None
-        if strategy == "freeze" and not args.freeze_rule:
-            schedule = results["drop"].dropped_at
-        net = make_model(model, split, None, args.seed)
-        config = TrainConfig(
-            strategy=strategy,  # type: ignore[arg-type]
-            schedule=schedule,
-            median_rule=run != "drop_nomedian",
-            **base,  # type: ignore[arg-type]
-        )
-        results[run] = train(net, split, config)
-        r = results[run]
-        print(
-            f"  {model} {data} {strategy}: {r.time_s:.1f}s acc {r.accuracy:.2f}% "
-            f"dropped_at {r.dropped_at}",
-            flush=True,
-        )
-    return {
-        "model": model,
-        "data": data,
+
+
+def execute(out: Path, config: Config, split: DataSplit, seed: int, run: str) -> dict[str, Any]:
+    """One run; its JSON (with wall / CPU time including validation, and the load)."""
+    tc = train_config(config, run, seed, out)
+    net = make_model(config.model, split, config.width, seed)
+    load, wall, cpu = os.getloadavg()[0], time.perf_counter(), time.process_time()
+    result = train(net, split, tc)
+    payload = {
+        "config": config.name,
+        "model": config.model,
+        "data": config.data,
+        "width": config.width,
+        "run": run,
         "train_samples": len(split.train),
         "test_samples": len(split.test),
-        "load_before": load_before,
-        "load_after": os.getloadavg(),
-        "results": {k: v.to_json() for k, v in results.items()},
+        "lr": tc.lr,
+        "lr_steps": list(tc.lr_steps),
+        "batch_size": tc.batch_size,
+        "load_before": load,
+        "load_after": os.getloadavg()[0],
+        "total_wall_s": time.perf_counter() - wall,
+        "total_cpu_s": time.process_time() - cpu,
+        "finished": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
+        **result.to_json(),
     }
+    path = run_path(out, config, seed, run)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_suffix(".tmp")
+    tmp.write_text(json.dumps(payload))
+    tmp.replace(path)  # atomic: a killed run leaves no half-written result
+    return payload
+
+
+def pending(
+    out: Path, configs: Sequence[Config], seeds: Sequence[int]
+) -> Iterator[tuple[Config, int, str]]:
+    """The missing runs: first passes seed-major (every configuration's seed 0, then seed 1,
+    ...; one configuration's runs back to back), then the second passes likewise."""
+    for first in (True, False):
+        for seed in seeds:
+            for config in configs:
+                if seed not in config.seeds:
+                    continue
+                for run in config.runs if first else config.extra_runs:
+                    if not run_path(out, config, seed, run).exists():
+                        yield config, seed, run
+
+
+def run_protocol(
+    out: Path, configs: Sequence[Config], seeds: Sequence[int], args: argparse.Namespace
+) -> None:
+    splits: dict[tuple[str, str, int, int], DataSplit] = {}
+    deadline = time.time() + args.max_hours * 3600 if args.max_hours else None
+    todo = list(pending(out, configs, seeds))
+    print(f"{len(todo)} runs to go", flush=True)
+    for k, (config, seed, run) in enumerate(todo, start=1):
+        if deadline is not None and time.time() > deadline:
+            print("deadline reached; start again to continue", flush=True)
+            return
+        key = (config.model, config.data, config.max_train, config.max_test)
+        if key not in splits:
+            try:
+                splits[key] = prepare(config.model, config.data, args.data_root, *key[2:])
+            except DataUnavailable as exc:
+                print(f"skipped {config.name}: {exc}", flush=True)
+                continue
+        r = execute(out, config, splits[key], seed, run)
+        print(
+            f"[{k}/{len(todo)} {r['finished']}] {config.name} s{seed} {run}: "
+            f"cpu {r['cpu_s']:.1f}s wall {r['time_s']:.1f}s acc {r['accuracy']:.2f} "
+            f"(best {r['best_accuracy']:.2f}) load {r['load_before']:.1f} "
+            f"dropped {r['dropped_at']}",
+            flush=True,
+        )
+
+
+# ------------------------------------------------------------------------------- tables
+
+
+@dataclass
+class Cell:
+    values: list[float] = field(default_factory=list)
+
+    def __str__(self) -> str:
+        if not self.values:
+            return "-"
+        m = statistics.fmean(self.values)
+        if len(self.values) == 1:
+            return f"{m:.1f}"
+        return f"{m:.1f} ± {statistics.stdev(self.values):.1f}"
+
+    @property
+    def mean(self) -> float:
+        return statistics.fmean(self.values) if self.values else float("nan")
+
+
+def row(cells: Sequence[object]) -> str:
+    return "| " + " | ".join(map(str, cells)) + " |"
+
+
+def nanmean(values: Iterator[float]) -> float:
+    kept = [v for v in values if v == v]
+    return statistics.fmean(kept) if kept else float("nan")
 
 
 def delta_t(t_ref: float, t: float) -> float:
@@ -94,194 +272,285 @@ def mean_macs(result: dict[str, Any]) -> float:
     return sum(e["forward_macs"] for e in log) / max(len(log), 1) / 1e6
 
 
-def warmup_factor(ref: dict[str, Any], run: dict[str, Any]) -> float:
-    """Machine-speed drift between two runs, from their identical warm-up epochs.
-
-    Epochs ``1..e1`` do exactly the same work in every strategy (same weights, batches and
-    updates; no statistics yet), so the ratio of their durations is how much faster or
-    slower the shared machine ran ``run`` than ``ref``. Multiplying ``run``'s time by it
-    removes that first-order drift (reported beside the raw numbers, never instead).
-    """
-    w = ref["warmup"]
-    t_ref = sum(e["seconds"] for e in ref["log"][:w])
-    t_run = sum(e["seconds"] for e in run["log"][:w])
-    return t_ref / t_run if t_run > 0 else 1.0
+def load_runs(out: Path, config: Config) -> dict[int, dict[str, dict[str, Any]]]:
+    """``{seed: {run: result}}`` for the seeds where the run files exist."""
+    found: dict[int, dict[str, dict[str, Any]]] = {}
+    for seed in config.seeds:
+        for run in config.all_runs:
+            path = run_path(out, config, seed, run)
+            if path.exists():
+                found.setdefault(seed, {})[run] = json.loads(path.read_text())
+    return found
 
 
-def normalised_time(ref: dict[str, Any], run: dict[str, Any]) -> float:
-    return float(run["time_s"]) * warmup_factor(ref, run)
+def label(config: Config) -> str:
+    names = {"vgg11": "VGG-11", "vgg16": "VGG-16", "resnet18": "ResNet-18",
+             "resnet50": "ResNet-50", "timr": "TIMR"}  # fmt: skip
+    w = "" if config.width is None else f" (width {config.width:g})"
+    return f"{names[config.model]}{w}"
 
 
-def table(rows: list[dict[str, Any]]) -> str:
-    """Thesis Tables 6.7/6.8 (+ 6.9's MACs). dT: eq. 6.2; dT*: warm-up-normalised."""
+def main_table(out: Path, configs: Sequence[Config], rule: str) -> tuple[str, list[dict[str, Any]]]:
+    """Tables 6.7/6.8 style for ``drop-<rule>`` / ``freeze-<rule>``; per-config means too."""
     cols = [
-        "network", "data", "SGD T (s)", "SGD A (%)", "Freeze T", "Freeze A", "Freeze dT (%)",
-        "Freeze dT* (%)", "Drop T", "Drop A", "Drop dT (%)", "Drop dT* (%)",
-        "Drop vs Freeze dT* (%)", "MMAC SGD", "MMAC Drop", "dMAC (%)", "load avg",
+        "network", "data", "N", "seeds", "SGD T cpu (s)", "SGD A (%)", "SGD A best",
+        "Freeze T cpu", "Freeze A", "Freeze ΔT (%)", "Drop T cpu", "Drop A", "Drop A best",
+        "Drop ΔT (%)", "Drop ΔT wall (%)", "Drop vs Freeze ΔT (%)", "Drop ΔA (pts)",
+        "MMAC SGD", "MMAC Drop", "ΔMAC (%)",
     ]  # fmt: skip
-    has_cpu = all("cpu_s" in r for row in rows for r in row["results"].values())
-    if has_cpu:
-        cols += ["Freeze dT cpu (%)", "Drop dT cpu (%)"]
     lines = ["| " + " | ".join(cols) + " |", "|" + "---|" * len(cols)]
-    for row in rows:
-        r = row["results"]
-        s, f, d = r["sgd"], r["freeze"], r["drop"]
-        t_s, t_f, t_d = s["time_s"], f["time_s"], d["time_s"]
-        n_f, n_d = normalised_time(s, f), normalised_time(s, d)
-        m_s, m_d = mean_macs(s), mean_macs(d)
-        cells = [
-            row["model"], row["data"], f"{t_s:.1f}", f"{s['accuracy']:.2f}", f"{t_f:.1f}",
-            f"{f['accuracy']:.2f}", f"{delta_t(t_s, t_f):.1f}", f"{delta_t(t_s, n_f):.1f}",
-            f"{t_d:.1f}", f"{d['accuracy']:.2f}", f"{delta_t(t_s, t_d):.1f}",
-            f"{delta_t(t_s, n_d):.1f}", f"{delta_t(n_f, n_d):.1f}", f"{m_s:.2f}", f"{m_d:.2f}",
-            f"{delta_t(m_s, m_d):.1f}",
-            f"{row['load_before'][0]:.1f}-{row['load_after'][0]:.1f}",
-        ]  # fmt: skip
-        if has_cpu:
-            cells += [
-                f"{delta_t(s['cpu_s'], f['cpu_s']):.1f}",
-                f"{delta_t(s['cpu_s'], d['cpu_s']):.1f}",
-            ]
-        lines.append("| " + " | ".join(cells) + " |")
-    return "\n".join(lines)
-
-
-def schedules(rows: list[dict[str, Any]]) -> str:
-    """When each unit was dropped, per configuration and drop run."""
-    out = []
-    for row in rows:
-        for run in ("drop", "drop_nomedian"):
-            if run in row["results"]:
-                at = row["results"][run]["dropped_at"]
-                text = ", ".join(f"{k}@{v}" for k, v in at.items()) or "nothing dropped"
-                out.append(f"- {row['model']} {row['data']} {run}: {text}")
-    return "\n".join(out)
-
-
-def ablation_table(rows: list[dict[str, Any]]) -> str:
-    """Dropping without the median rule (eq. 5.4 alone) against the same SGD run."""
-    lines = [
-        "| network | data | SGD T (s) | SGD A (%) | Drop T | Drop A | Drop dT* (%) "
-        "| no-median T | no-median A | no-median dT (%) | no-median dT* (%) |",
-        "|" + "---|" * 11,
-    ]
-    for row in rows:
-        r = row["results"]
-        if "drop_nomedian" not in r:
+    summary = []
+    for config in configs:
+        d_run, f_run = f"drop-{rule}", f"freeze-{rule}"
+        cells: dict[str, Cell] = {c: Cell() for c in cols[4:]}
+        seeds = []
+        for seed, runs in sorted(load_runs(out, config).items()):
+            if not {"sgd", d_run} <= runs.keys():
+                continue
+            seeds.append(seed)
+            s, d = runs["sgd"], runs[d_run]
+            cells["SGD T cpu (s)"].values.append(s["cpu_s"])
+            cells["SGD A (%)"].values.append(s["accuracy"])
+            cells["SGD A best"].values.append(s["best_accuracy"])
+            cells["Drop T cpu"].values.append(d["cpu_s"])
+            cells["Drop A"].values.append(d["accuracy"])
+            cells["Drop A best"].values.append(d["best_accuracy"])
+            cells["Drop ΔT (%)"].values.append(delta_t(s["cpu_s"], d["cpu_s"]))
+            cells["Drop ΔT wall (%)"].values.append(delta_t(s["time_s"], d["time_s"]))
+            cells["Drop ΔA (pts)"].values.append(d["accuracy"] - s["accuracy"])
+            cells["MMAC SGD"].values.append(mean_macs(s))
+            cells["MMAC Drop"].values.append(mean_macs(d))
+            cells["ΔMAC (%)"].values.append(delta_t(mean_macs(s), mean_macs(d)))
+            if f_run in runs:
+                f = runs[f_run]
+                cells["Freeze T cpu"].values.append(f["cpu_s"])
+                cells["Freeze A"].values.append(f["accuracy"])
+                cells["Freeze ΔT (%)"].values.append(delta_t(s["cpu_s"], f["cpu_s"]))
+                cells["Drop vs Freeze ΔT (%)"].values.append(delta_t(f["cpu_s"], d["cpu_s"]))
+        if not seeds:
             continue
-        s, d, n = r["sgd"], r["drop"], r["drop_nomedian"]
+        fmt = {c: (f"{v.mean:.2f}" if c.startswith("MMAC") else str(v)) for c, v in cells.items()}
+        n = config.max_train
         lines.append(
-            f"| {row['model']} | {row['data']} | {s['time_s']:.1f} | {s['accuracy']:.2f} "
-            f"| {d['time_s']:.1f} | {d['accuracy']:.2f} "
-            f"| {delta_t(s['time_s'], normalised_time(s, d)):.1f} "
-            f"| {n['time_s']:.1f} | {n['accuracy']:.2f} | {delta_t(s['time_s'], n['time_s']):.1f} "
-            f"| {delta_t(s['time_s'], normalised_time(s, n)):.1f} |"
+            "| " + " | ".join([label(config), config.data, str(n), ",".join(map(str, seeds)),
+                                *fmt.values()]) + " |"
+        )  # fmt: skip
+        summary.append(
+            {
+                "family": config.model,
+                "tier": config.tier,
+                "dT": cells["Drop ΔT (%)"].mean,
+                "dA": cells["Drop ΔA (pts)"].mean,
+                "dF": cells["Drop vs Freeze ΔT (%)"].mean,
+            }
         )
+    return "\n".join(lines), summary
+
+
+def ablation_table(out: Path, configs: Sequence[Config]) -> str:
+    """Every median-rule variant against the same SGD runs."""
+    rules = [r for r in ABLATION]
+    cols = ["network", "data", "rule", "seeds", "T cpu (s)", "ΔT (%)", "A (%)", "A best",
+            "ΔA (pts)", "units dropped", "first drop (epoch)"]  # fmt: skip
+    lines = ["| " + " | ".join(cols) + " |", "|" + "---|" * len(cols)]
+    means: dict[str, list[tuple[float, float]]] = {r: [] for r in rules}
+    for config in configs:
+        if not set(rules) & set(config.extra_runs):
+            continue
+        found = load_runs(out, config)
+        for run in rules:
+            c = {k: Cell() for k in cols[4:]}
+            seeds = []
+            for seed, runs in sorted(found.items()):
+                if not {"sgd", run} <= runs.keys():
+                    continue
+                seeds.append(seed)
+                s, d = runs["sgd"], runs[run]
+                c["T cpu (s)"].values.append(d["cpu_s"])
+                c["ΔT (%)"].values.append(delta_t(s["cpu_s"], d["cpu_s"]))
+                c["A (%)"].values.append(d["accuracy"])
+                c["A best"].values.append(d["best_accuracy"])
+                c["ΔA (pts)"].values.append(d["accuracy"] - s["accuracy"])
+                c["units dropped"].values.append(len(d["dropped_at"]))
+                if d["dropped_at"]:
+                    c["first drop (epoch)"].values.append(min(d["dropped_at"].values()))
+            if seeds:
+                means[run].append((c["ΔT (%)"].mean, c["ΔA (pts)"].mean))
+                seed_list = ",".join(map(str, seeds))
+                lines.append(row([label(config), config.data, run[5:], seed_list, *c.values()]))
+    lines.append("")
+    lines.append("Mean over the configurations above (ΔT %, ΔA points):")
+    for run, vals in means.items():
+        if vals:
+            t = statistics.fmean(v[0] for v in vals)
+            a = statistics.fmean(v[1] for v in vals)
+            lines.append(f"- {run[5:]}: ΔT {t:.1f} %, ΔA {a:+.2f} ({len(vals)} configurations)")
     return "\n".join(lines)
 
 
-def plot(row: dict[str, Any], path: Path) -> None:
+def cache_table(out: Path, configs: Sequence[Config], rule: str) -> str:
+    """Cache footprint, build and read time per epoch, against the compute it replaces.
+
+    Read: the drop run's ``tail_seconds`` (fetching the head's inputs from the cache) per
+    epoch after its last cache was built; replaced: the freeze run's ``tail_seconds`` (the
+    no-grad forward through the same frozen units) on the same epochs.
+    """
+    cols = ["network", "data", "seeds", "cache MB (max)", "builds", "build s (total)",
+            "read s/epoch", "frozen forward s/epoch (freeze)", "drop epoch cpu s (end)",
+            "freeze epoch cpu s (end)", "SGD epoch cpu s"]  # fmt: skip
+    lines = ["| " + " | ".join(cols) + " |", "|" + "---|" * len(cols)]
+    for config in configs:
+        c = {k: Cell() for k in cols[3:]}
+        seeds = []
+        for seed, runs in sorted(load_runs(out, config).items()):
+            d, f, s = runs.get(f"drop-{rule}"), runs.get(f"freeze-{rule}"), runs.get("sgd")
+            if d is None or f is None or s is None or not d["dropped_at"]:
+                continue
+            seeds.append(seed)
+            log_d, log_f = d["log"], f["log"]
+            last_build = max(e["epoch"] for e in log_d if e["cache_seconds"] > 0)
+            after = [k for k, e in enumerate(log_d) if e["epoch"] > last_build]
+            c["cache MB (max)"].values.append(max(e["cache_bytes"] for e in log_d) / 1e6)
+            c["builds"].values.append(sum(1 for e in log_d if e["cache_seconds"] > 0))
+            c["build s (total)"].values.append(sum(e["cache_seconds"] for e in log_d))
+            if after:
+                c["read s/epoch"].values.append(
+                    statistics.fmean(log_d[k]["tail_seconds"] for k in after)
+                )
+                c["frozen forward s/epoch (freeze)"].values.append(
+                    statistics.fmean(log_f[k]["tail_seconds"] for k in after)
+                )
+                c["drop epoch cpu s (end)"].values.append(
+                    statistics.fmean(log_d[k]["cpu_seconds"] for k in after)
+                )
+                c["freeze epoch cpu s (end)"].values.append(
+                    statistics.fmean(log_f[k]["cpu_seconds"] for k in after)
+                )
+            c["SGD epoch cpu s"].values.append(statistics.fmean(e["cpu_seconds"] for e in s["log"]))
+        if seeds:
+            fmt = [f"{v.mean:.3f}" if v.values and v.mean < 10 else str(v) for v in c.values()]
+            lines.append(
+                "| "
+                + " | ".join([label(config), config.data, ",".join(map(str, seeds)), *fmt])
+                + " |"
+            )
+    return "\n".join(lines)
+
+
+def schedules(out: Path, configs: Sequence[Config]) -> str:
+    lines = []
+    for config in configs:
+        for seed, runs in sorted(load_runs(out, config).items()):
+            for run, r in runs.items():
+                if run.startswith("drop"):
+                    at = r["dropped_at"]
+                    by_epoch: dict[int, list[str]] = {}
+                    for unit, epoch in at.items():
+                        by_epoch.setdefault(int(epoch), []).append(unit)
+                    text = "; ".join(
+                        f"@{e}: {us[0]}" + (f"..{us[-1]} ({len(us)})" if len(us) > 1 else "")
+                        for e, us in sorted(by_epoch.items())
+                    )
+                    lines.append(f"- {config.name} s{seed} {run}: {text or 'nothing dropped'}")
+    return "\n".join(lines)
+
+
+def plot(out: Path, config: Config, rule: str) -> Path | None:
+    """Seed 0 (or the first seed present): MACs, parameters, seconds, accuracy per epoch."""
+    found = load_runs(out, config)
+    if not found:
+        return None
+    runs = found[min(found)]
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    fig, axes = plt.subplots(1, 3, figsize=(13, 3.6))
-    colors = {"sgd": "tab:red", "freeze": "tab:blue", "drop": "tab:green", "drop_nomedian": "k"}
-    for strategy, res in row["results"].items():
-        epochs = [e["epoch"] for e in res["log"]]
-        axes[0].plot(
-            epochs,
-            [e["forward_macs"] / 1e6 for e in res["log"]],
-            "o-",
-            color=colors[strategy],
-            label=strategy,
-        )
-        axes[1].plot(
-            epochs,
-            [e["forward_params"] / 1e3 for e in res["log"]],
-            "o-",
-            color=colors[strategy],
-            label=strategy,
-        )
-        axes[2].plot(
-            epochs, [e["seconds"] for e in res["log"]], "o-", color=colors[strategy], label=strategy
-        )
-        if strategy.startswith("drop"):
-            axes[2].plot(
-                epochs,
-                [e["cache_seconds"] for e in res["log"]],
-                "*--",
-                color=colors[strategy],
-                label=f"{strategy}: caching",
-            )
-    titles = ("forward MMAC / sample", "parameters in the forward pass (k)", "seconds / epoch")
+    fig, axes = plt.subplots(1, 4, figsize=(17, 3.8))
+    colours = {"sgd": "tab:red", f"freeze-{rule}": "tab:blue", f"drop-{rule}": "tab:green",
+               "drop-thesis": "tab:orange", "drop-raw": "tab:purple", "drop-none": "k",
+               "drop-lead": "tab:olive"}  # fmt: skip
+    for run, res in runs.items():
+        colour = colours.get(run, "tab:gray")
+        log = res["log"]
+        ep = [e["epoch"] for e in log]
+        axes[0].plot(ep, [e["forward_macs"] / 1e6 for e in log], "-", color=colour, label=run)
+        axes[1].plot(ep, [e["forward_params"] / 1e3 for e in log], "-", color=colour, label=run)
+        axes[2].plot(ep, [e["cpu_seconds"] for e in log], "-", color=colour, label=run)
+        if run.startswith("drop"):
+            built = [(e["epoch"], e["cache_seconds"]) for e in log if e["cache_seconds"] > 0]
+            if built:
+                axes[2].plot(*zip(*built, strict=True), "*", color=colour, ms=10)
+        acc = [(e["epoch"], e["accuracy"]) for e in log if e["accuracy"] is not None]
+        if acc:
+            axes[3].plot(*zip(*acc, strict=True), "o-", color=colour, ms=3, label=run)
+    titles = ("forward MMAC / sample", "parameters in the forward pass (k)",
+              "CPU s / epoch (★ caching, wall)", "test accuracy (%)")  # fmt: skip
     for ax, title in zip(axes, titles, strict=True):
-        ax.set_title(title)
+        ax.set_title(title, fontsize=10)
         ax.set_xlabel("epoch")
         ax.grid(alpha=0.3)
-    axes[0].legend()
-    axes[2].legend()
-    fig.suptitle(f"{row['model']} on {row['data']}")
+    axes[0].legend(fontsize=7)
+    seed = min(found)
+    fig.suptitle(f"{label(config)} on {config.data}, {config.max_train} images, seed {seed}")
     fig.tight_layout()
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=90)
+    path = out / f"{config.name}.png"
+    fig.savefig(path, dpi=80)
     plt.close(fig)
+    return path
 
 
-def print_tables(rows: list[dict[str, Any]]) -> None:
-    print(table(rows))
-    print()
-    print(schedules(rows))
-    if any("drop_nomedian" in row["results"] for row in rows):
-        print()
-        print(ablation_table(rows))
+def report(out: Path, configs: Sequence[Config], rule: str) -> str:
+    main, summary = main_table(out, configs, rule)
+    parts = [f"## Drop / freeze with rule `{rule}` (T: process CPU s; A: last epoch)", main]
+    for name, keep in (
+        (
+            "VGG + ResNet (sized-down widths)",
+            lambda s: s["family"] != "timr" and s["tier"] != "full",
+        ),
+    ):
+        sel = [s for s in summary if keep(s)]
+        if sel:
+            parts.append(
+                f"{name}: mean Drop ΔT {statistics.fmean(s['dT'] for s in sel):.1f} %, "
+                f"mean ΔA {statistics.fmean(s['dA'] for s in sel):+.2f} points, "
+                f"mean Drop vs Freeze ΔT {nanmean(s['dF'] for s in sel):.1f} % "
+                f"({len(sel)} configurations)"
+            )
+    parts += ["## Median-rule ablation (same SGD runs)", ablation_table(out, configs)]
+    parts += ["## Feature cache (drop) vs the frozen forward it replaces (freeze)",
+              cache_table(out, configs, rule)]  # fmt: skip
+    parts += ["## Schedules (unit dropped at the end of epoch)", schedules(out, configs)]
+    return "\n\n".join(parts)
 
 
 def main() -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    p.add_argument("--configs", default=DEFAULT_CONFIGS, help="model:data,model:data,...")
-    p.add_argument("--epochs", type=int, default=12)
-    p.add_argument("--warmup", type=int, default=2)
-    p.add_argument("--batch-size", type=int, default=128)
-    p.add_argument("--max-train", type=int, default=1500)
-    p.add_argument("--max-test", type=int, default=1000)
-    p.add_argument("--threads", type=int, default=1)
-    p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--freeze-rule", action="store_true", help="freeze decides by itself")
-    p.add_argument("--ablate-median", action="store_true", help="also drop without the median rule")
-    p.add_argument("--data-root", type=Path, default=DEFAULT_DATA_ROOT)
     p.add_argument("--out", type=Path, default=Path("out/layerdrop"))
-    p.add_argument("--from-json", type=Path, default=None, help="only re-print a saved run")
+    p.add_argument("--seeds", default="0,1,2")
+    p.add_argument("--tiers", default="main,r50,full,timr")
+    p.add_argument("--only", default=None, help="model:data,... (default: all)")
+    p.add_argument("--rule", default=DEFAULT_RULE, help="the rule of the main table")
+    p.add_argument("--data-root", type=Path, default=DEFAULT_DATA_ROOT)
+    p.add_argument("--max-hours", type=float, default=None, help="stop starting runs after")
+    p.add_argument("--tables-only", action="store_true", help="only tables + plots")
     args = p.parse_args()
-    if args.from_json is not None:
-        saved = json.loads(args.from_json.read_text())
-        print_tables(saved["rows"])
-        return 0
-    torch.set_num_threads(args.threads)
-    print(
-        f"threads {args.threads}, seed {args.seed}, epochs {args.epochs} "
-        f"(warm-up {args.warmup}), load average {os.getloadavg()}",
-        flush=True,
-    )
-    start = time.perf_counter()
-    rows = []
-    for item in args.configs.split(","):
-        model, data = item.split(":")
-        try:
-            rows.append(run_config(model, data, args))
-        except DataUnavailable as exc:
-            print(f"skipped {item}: {exc}")
-            continue
-        plot(rows[-1], args.out / f"{model}_{data}.png")
-    args.out.mkdir(parents=True, exist_ok=True)
-    meta = {
-        "args": {k: str(v) for k, v in vars(args).items()},
-        "wall_s": time.perf_counter() - start,
-    }
-    (args.out / "bench.json").write_text(json.dumps({**meta, "rows": rows}, indent=1))
-    print_tables(rows)
-    print(f"wall {meta['wall_s']:.0f}s; load average now {os.getloadavg()}")
+    torch.set_num_threads(1)
+    tiers = set(args.tiers.split(","))
+    only = set(args.only.split(",")) if args.only else None
+    configs = [
+        c for c in PROTOCOL if c.tier in tiers and (only is None or f"{c.model}:{c.data}" in only)
+    ]
+    seeds = [int(s) for s in args.seeds.split(",")]
+    if not args.tables_only:
+        print(f"load average {os.getloadavg()}, threads {torch.get_num_threads()}", flush=True)
+        run_protocol(args.out, configs, seeds, args)
+    text = report(args.out, configs, args.rule)
+    (args.out / "tables.md").parent.mkdir(parents=True, exist_ok=True)
+    (args.out / "tables.md").write_text(text + "\n")
+    for config in configs:
+        plot(args.out, config, args.rule)
+    print(text)
     return 0
 
 

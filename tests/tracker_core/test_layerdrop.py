@@ -11,11 +11,13 @@ from tracker_core.layerdrop.cache import ImageSource, build_cache
 from tracker_core.layerdrop.data import ImageData, make_split, permutation_test_mask
 from tracker_core.layerdrop.models import MODELS, ModelSpec, build_model
 from tracker_core.layerdrop.score import (
+    RULES,
     GradientStats,
     decide,
     layer_score,
     median_rule,
     n_candidates,
+    n_positive_lead,
     standardise,
 )
 from tracker_core.layerdrop.train import TrainConfig, replayed_cut, train
@@ -107,6 +109,46 @@ def test_decide_combines_standardisation_candidates_and_median() -> None:
     assert d.n_drop == 2 and d.dropped_scores == d.standardised[:2]
     blocked = decide(scores, [5.0])  # earlier drops had much higher scores
     assert blocked.n_drop == 0 and blocked.median_candidates is not None
+
+
+@pytest.mark.parametrize(
+    ("scores", "expected"),
+    [
+        ([1.0, 0.5, -0.2, -1.3], 2),
+        ([-0.5, 1.2, -0.7], 0),  # a leading layer that still learns is never dropped
+        ([0.8, 0.9, 1.0], 2),  # the last conv unit stays
+        ([0.0, 1.0, -1.0], 0),
+        ([], 0),
+    ],
+)
+def test_positive_lead(scores: list[float], expected: int) -> None:
+    assert n_positive_lead(scores) == expected
+
+
+def test_thesis_rule_makes_the_first_drop_a_bar_and_raw_does_not() -> None:
+    """VGG's pattern: conv1 goes alone with a high P'; later candidates have higher raw P."""
+    first = decide([0.40, 0.30, 0.31, 0.30, 0.29], [], "thesis")
+    assert first.n_drop == 1 and first.dropped_scores[0] == pytest.approx(2.0, abs=0.1)
+    later = [0.45, 0.46, 0.30, 0.31]  # conv2-3 now change less than conv4-5: +, +, -, -
+    assert decide(later, first.dropped_scores, "thesis").n_drop == 0  # M_c ~1.0 < M_d 2.0
+    raw_first = decide([0.40, 0.30, 0.31, 0.30, 0.29], [], "raw")
+    assert raw_first.dropped_scores == (0.40,)  # the raw score is what raw keeps
+    raw = decide(later, raw_first.dropped_scores, "raw")
+    assert raw.n_drop == 2 and raw.median_candidates == pytest.approx(0.455)
+    assert decide([0.35, 0.36, 0.30, 0.31], [0.40], "raw").n_drop == 0  # 0.355 < 0.40
+
+
+def test_rules_on_a_leading_negative_score() -> None:
+    scores = [0.20, 0.60, 0.30, 0.25]  # standardised: -, +, -, -  (ResNet's stem pattern)
+    assert decide(scores, [], "thesis").n_drop == 2  # eq. 5.4 literally: stem included
+    assert decide(scores, [], "none").n_drop == 2
+    assert decide(scores, [], "lead").n_drop == 0 == decide(scores, [], "positive").n_drop
+    assert decide([0.6, 0.5, 0.2, 0.1], [0.9], "lead").n_drop == 0  # median test on raw P
+    assert decide([0.6, 0.5, 0.2, 0.1], [0.9], "positive").n_drop == 2  # no median test
+    assert decide([0.6, 0.5, 0.2, 0.1], [9.0], "none").n_drop == 2
+    with pytest.raises(ValueError, match="rule"):
+        decide(scores, [], "median")  # type: ignore[arg-type]
+    assert set(RULES) == {"thesis", "raw", "lead", "positive", "none"}
 
 
 # ------------------------------------------------------------------ split and cache
@@ -276,3 +318,45 @@ def test_timr_backbone_trains_and_splits() -> None:
     cache = build_cache(Split(model, 2).tail, ImageSource(data), memory_limit=1 << 30)
     with torch.no_grad():
         torch.testing.assert_close(Split(model, 2).head(cache.get(torch.arange(2)))[0], model(x))
+
+
+def test_lr_steps_and_best_accuracy() -> None:
+    config = TrainConfig(epochs=6, warmup=2, lr=0.1, lr_steps=(2, 4))
+    assert [config.lr_at(k) for k in range(1, 7)] == pytest.approx(
+        [0.1, 0.1, 0.01, 0.01, 0.001, 0.001]
+    )
+    data = _random_split(96)
+    r = train(
+        build_model("vgg11", ModelSpec(num_classes=4), 0),
+        data,
+        TrainConfig(strategy="sgd", epochs=4, warmup=1, batch_size=32, lr=0.02, lr_steps=(2,),
+                    eval_every=1),
+    )  # fmt: skip
+    assert [e.lr for e in r.log] == pytest.approx([0.02, 0.02, 0.002, 0.002])
+    validated = [e.accuracy for e in r.log]
+    assert None not in validated and r.best_accuracy == max(validated)  # type: ignore[type-var]
+    assert r.log[-1].accuracy == r.accuracy
+    assert r.to_json()["best_accuracy"] == r.best_accuracy
+
+
+def test_tail_seconds_and_cache_bytes_are_logged(tmp_path: pytest.TempPathFactory) -> None:
+    """Drop logs its cache's size and read time, freeze the frozen forward it replaces."""
+    data = _random_split(96)
+    schedule = {"conv1": 1, "conv2": 1}
+    logs = {}
+    for strategy in ("drop", "freeze"):
+        r = train(
+            build_model("vgg11", ModelSpec(num_classes=4), 0),
+            data,
+            TrainConfig(strategy=strategy, epochs=3, warmup=1, batch_size=32, lr=0.02,
+                        schedule=schedule, cache_dir=tmp_path),  # type: ignore[arg-type]
+        )  # fmt: skip
+        logs[strategy] = r.log
+        assert r.rule is None  # a replayed schedule, no rule decided
+    drop, freeze = logs["drop"], logs["freeze"]
+    assert drop[0].tail_seconds == 0.0 == freeze[0].tail_seconds  # nothing cut yet
+    assert all(e.tail_seconds > 0 for e in drop[1:] + freeze[1:])
+    # conv2 output: 16 channels (width 1/8 of 128) x 8 x 8 after the two pools, float32
+    n_train = len(data.train)  # type: ignore[attr-defined]
+    assert drop[1].cache_bytes == drop[2].cache_bytes == n_train * 16 * 8 * 8 * 4
+    assert all(e.cache_bytes == 0 for e in freeze)

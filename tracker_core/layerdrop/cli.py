@@ -1,13 +1,17 @@
 """``timr fasttrain``: train one model with one strategy and write the result as JSON.
 
     timr fasttrain --model vgg11|vgg16|resnet18|resnet50|timr --data mnist|animal|patches
-                   --strategy sgd|freeze|drop [--epochs E --warmup W] [--lr LR]
-                   [--batch-size B] [--seed S] [--threads N] [--width W]
+                   --strategy sgd|freeze|drop [--rule thesis|raw|lead|positive|none]
+                   [--epochs E --warmup W] [--lr LR] [--lr-steps E1,E2 --lr-gamma G]
+                   [--batch-size B] [--seed S] [--threads N] [--width W] [--eval-every N]
                    [--max-train N] [--max-test N] [--data-root DIR] [--cache-dir DIR]
                    [--save FILE] --json OUT
 
-OUT holds ``time_s``, ``accuracy``, ``epochs``, ``dropped_at`` ({unit: epoch}) and the
-per-epoch log (seconds, caching seconds, forward MACs and parameters, scores, decisions).
+OUT holds ``time_s`` / ``cpu_s``, ``accuracy`` (last epoch) and ``best_accuracy`` (best
+validated epoch, ``--eval-every``), ``epochs``, ``dropped_at`` ({unit: epoch}) and the
+per-epoch log (seconds, CPU seconds, caching and cache-read seconds, cache bytes, forward
+MACs and parameters, scores, decisions). ``--rule``: the median rule's variant
+(tracker_core.layerdrop.score; the default was picked by the 3-seed benchmark).
 ``--save`` writes the full model (tail + head weights) with the run's settings.
 """
 
@@ -23,6 +27,7 @@ import torch
 
 from tracker_core.layerdrop.data import DATASETS, DataSplit, DataUnavailable, load_data, subsample
 from tracker_core.layerdrop.models import MODELS, BlockModel, ModelSpec, build_model
+from tracker_core.layerdrop.score import DEFAULT_RULE, RULES
 from tracker_core.layerdrop.train import STRATEGIES, TrainConfig, TrainResult, train
 
 DEFAULT_DATA_ROOT = Path("../shared/data/train")
@@ -36,9 +41,13 @@ def add_parser(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None
     p.add_argument("--model", choices=MODELS, required=True)
     p.add_argument("--data", choices=DATASETS, required=True)
     p.add_argument("--strategy", choices=STRATEGIES, default="drop")
+    p.add_argument("--rule", choices=RULES, default=DEFAULT_RULE, help="median-rule variant")
     p.add_argument("--epochs", type=int, default=12, help="total, warm-up included")
     p.add_argument("--warmup", type=int, default=2, help="e1: epochs before any drop")
     p.add_argument("--lr", type=float, default=None, help="default: per model")
+    p.add_argument("--lr-steps", type=_epochs, default=(), help="e.g. 20: lr x gamma after")
+    p.add_argument("--lr-gamma", type=float, default=0.1)
+    p.add_argument("--eval-every", type=int, default=0, help="validate every N epochs")
     p.add_argument("--batch-size", type=int, default=128)
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--threads", type=int, default=1, help="torch threads (same for all runs)")
@@ -50,6 +59,16 @@ def add_parser(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None
     p.add_argument("--save", type=Path, default=None, help="write the trained full model here")
     p.add_argument("--json", type=Path, required=True, help="write the result here")
     p.set_defaults(func=cmd_fasttrain)
+
+
+def _epochs(text: str) -> tuple[int, ...]:
+    try:
+        steps = tuple(int(t) for t in text.split(",") if t.strip())
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected epochs like 20,40, got {text!r}") from None
+    if any(s < 1 for s in steps):
+        raise argparse.ArgumentTypeError(f"epochs are 1-based, got {text!r}")
+    return steps
 
 
 def default_width(model: str) -> float:
@@ -96,6 +115,10 @@ def cmd_fasttrain(args: argparse.Namespace) -> int:
         batch_size=args.batch_size,
         seed=args.seed,
         cache_dir=args.cache_dir,
+        rule=args.rule,
+        lr_steps=args.lr_steps,
+        lr_gamma=args.lr_gamma,
+        eval_every=args.eval_every,
     )
     result = train(model, split, config)
     extra = {
@@ -118,6 +141,7 @@ def cmd_fasttrain(args: argparse.Namespace) -> int:
         )
     print(
         f"{args.model} {args.data} {args.strategy}: {result.time_s:.1f}s, "
-        f"accuracy {result.accuracy:.2f}%, dropped_at {result.dropped_at}"
+        f"cpu {result.cpu_s:.1f}s, accuracy {result.accuracy:.2f}% "
+        f"(best {result.best_accuracy:.2f}%), dropped_at {result.dropped_at}"
     )
     return 0

@@ -12,15 +12,44 @@ Where the thesis is vague we chose:
   are negative. Algorithm 2 line 30 reads ``n* > 1`` while the text says the found
   sub-sequence "includes at least one layer": we drop from one layer up.
 - The median rule (``M_c >= M_d``) passes trivially before the first drop (no ``M_d``).
+
+The median rule comes in variants (``rule``, :data:`RULES`):
+
+- ``thesis``: literal. ``M_d`` is the median of the standardised scores the dropped layers
+  had when they were dropped. Each epoch standardises over a different, smaller set of
+  layers, so a first drop with a high ``P'`` (VGG's conv1: +2.3) becomes a bar that no
+  later candidate set reaches, and nothing else is ever dropped.
+- ``raw``: the same test on the raw scores ``P_l`` (eq. 5.2), which the thesis calls
+  "comparable across the layers" and which mean the same from one epoch to the next. It is
+  exactly the literal test with the dropped layers' stored scores re-standardised each
+  epoch with the *current* head's mean and deviation (eq. 5.3 is affine, and the median
+  commutes with it), i.e. ``M_c`` and ``M_d`` measured in the same units.
+- ``lead``: ``raw``, and the candidates are only the head's leading run of *positive*
+  standardised scores (stopping before the last conv unit): eq. 5.4's text says a negative
+  score means "the layer is still learning", yet the literal ``n*`` drops a leading
+  negative layer whenever a positive one follows (ResNet's stem at P' = -1.8).
+- ``positive``: ``lead``'s candidates without any median test.
+- ``none``: ablation, eq. 5.4 alone (drop whenever it finds candidates).
+
+That is two choices crossed: the candidates (eq. 5.4 literal: ``thesis``, ``raw``,
+``none``; the positive leading run: ``lead``, ``positive``) and the median test (on ``P'``:
+``thesis``; on ``P``: ``raw``, ``lead``; none: ``positive``, ``none``).
 """
 
 from __future__ import annotations
 
 from collections.abc import Iterable, Sequence
 from dataclasses import dataclass
+from typing import Literal
 
 import numpy as np
 import torch
+
+Rule = Literal["thesis", "raw", "lead", "positive", "none"]
+RULES: tuple[Rule, ...] = ("thesis", "raw", "lead", "positive", "none")
+#: The rule ``timr fasttrain`` and the benchmark use unless told otherwise: picked by the
+#: 3-seed benchmark (docs/results.md, "Fast training by layer dropping").
+DEFAULT_RULE: Rule = "lead"
 
 
 def layer_score(sum_grad: Iterable[torch.Tensor], sum_abs_grad: Iterable[torch.Tensor]) -> float:
@@ -61,11 +90,20 @@ def n_candidates(std_scores: Sequence[float] | np.ndarray) -> int:
     return 0
 
 
+def n_positive_lead(std_scores: Sequence[float] | np.ndarray) -> int:
+    """``lead`` candidates: the leading run of positive scores, never the last conv unit."""
+    s = list(std_scores)
+    n = 0
+    while n < len(s) - 1 and s[n] > 0.0:
+        n += 1
+    return n
+
+
 def median_rule(candidate_scores: Sequence[float], dropped_scores: Sequence[float]) -> bool:
     """``M_c >= M_d``: candidates' median against the already dropped layers' median.
 
-    ``dropped_scores`` are the standardised scores each dropped layer had when it was
-    dropped. No candidates: False. Nothing dropped yet: True.
+    ``dropped_scores`` are the scores (standardised or raw, by rule) each dropped layer had
+    when it was dropped. No candidates: False. Nothing dropped yet: True.
     """
     if len(candidate_scores) == 0:
         return False
@@ -81,29 +119,44 @@ class DropDecision:
     scores: tuple[float, ...]  # P_l of the head's conv units, in order
     standardised: tuple[float, ...]  # P'_l (eq. 5.3)
     n_drop: int  # how many leading head conv units to drop (0: none)
-    median_candidates: float | None
-    median_dropped: float | None
+    median_candidates: float | None  # M_c, in the rule's units (P' or raw P)
+    median_dropped: float | None  # M_d, likewise
+    rule: Rule = "thesis"
+    n_candidates: int = 0  # before the median test
 
     @property
     def dropped_scores(self) -> tuple[float, ...]:
-        """The standardised scores of the units this decision drops (kept as M_d input)."""
-        return self.standardised[: self.n_drop]
+        """What the rule keeps of the units this decision drops (its later M_d input)."""
+        values = self.standardised if self.rule == "thesis" else self.scores
+        return values[: self.n_drop]
 
 
-def decide(scores: Sequence[float], dropped_scores: Sequence[float]) -> DropDecision:
-    """Algorithm 2 lines 25-30 for one epoch: standardise, find ``n*``, apply the median rule."""
+def decide(
+    scores: Sequence[float], dropped_scores: Sequence[float], rule: Rule = "thesis"
+) -> DropDecision:
+    """Algorithm 2 lines 25-30 for one epoch: standardise, find ``n*``, apply the median rule.
+
+    ``dropped_scores``: the concatenated :attr:`DropDecision.dropped_scores` of the earlier
+    decisions taken with the same ``rule``.
+    """
+    if rule not in RULES:
+        raise ValueError(f"rule must be one of {RULES}, got {rule!r}")
     std = standardise(scores)
-    n = n_candidates(std)
-    cand = [float(v) for v in std[:n]]
+    n = n_positive_lead(std) if rule in ("lead", "positive") else n_candidates(std)
+    values = std if rule in ("thesis", "none") else np.asarray(scores, dtype=np.float64)
+    cand = [float(v) for v in values[:n]]
+    against = [] if rule in ("none", "positive") else list(dropped_scores)
     m_c = float(np.median(cand)) if cand else None
-    m_d = float(np.median(dropped_scores)) if len(dropped_scores) else None
-    n_drop = n if median_rule(cand, dropped_scores) else 0
+    m_d = float(np.median(against)) if against else None
+    n_drop = n if median_rule(cand, against) else 0
     return DropDecision(
         scores=tuple(float(v) for v in scores),
         standardised=tuple(float(v) for v in std),
         n_drop=n_drop,
         median_candidates=m_c,
         median_dropped=m_d,
+        rule=rule,
+        n_candidates=n,
     )
 
 

@@ -31,6 +31,11 @@ Choices where Algorithm 2 is open:
 - ``time_s`` is the wall time of all training epochs, caching included, validation
   excluded; ``cpu_s`` the same in process CPU time, which on a shared machine depends far
   less on the other jobs (with one torch thread it is the time the run was on a core).
+- ``EpochLog.tail_seconds`` is what the tail costs in an epoch: for ``drop`` the time of
+  reading the head's inputs from the cache, for ``freeze`` the time of the no-grad forward
+  through the frozen units that the cache replaces (both include fetching the batch).
+- ``lr_steps``: the learning rate is multiplied by ``lr_gamma`` after each listed epoch
+  (the thesis's CIFAR-10 schedule: x0.1 after epoch 20; empty: fixed, as on MNIST).
 """
 
 from __future__ import annotations
@@ -55,7 +60,7 @@ from tracker_core.layerdrop.blocks import (
 )
 from tracker_core.layerdrop.cache import BatchSource, FeatureCache, ImageSource, build_cache
 from tracker_core.layerdrop.data import DataSplit, ImageData
-from tracker_core.layerdrop.score import DropDecision, GradientStats, decide
+from tracker_core.layerdrop.score import DEFAULT_RULE, DropDecision, GradientStats, Rule, decide
 
 Strategy = Literal["sgd", "freeze", "drop"]
 STRATEGIES: tuple[Strategy, ...] = ("sgd", "freeze", "drop")
@@ -66,17 +71,19 @@ class TrainConfig:
     strategy: Strategy = "drop"
     epochs: int = 12  # e1 + the epochs of Algorithm 2's loop (thesis: 60 on MNIST)
     warmup: int = 2  # e1 (thesis: 5 on MNIST, 10 on CIFAR-10)
-    lr: float = 0.05  # fixed, as on the thesis's MNIST runs
+    lr: float = 0.05  # fixed unless lr_steps, as on the thesis's MNIST runs
     momentum: float = 0.9
     weight_decay: float = 5e-4
-    batch_size: int = 128  # thesis: 256 (a quarter of our 4k-8k training sets is too few steps)
+    batch_size: int = 128  # thesis: 256
     seed: int = 0
     dense_floor: int | None = None  # L0; None: the model's dense units + 1
     schedule: Mapping[str, int] | None = None  # freeze/drop: replay {unit: epoch}, no rule
     cache_dir: Path | None = None
     cache_memory_limit: int = 0  # bytes; a smaller cache stays in RAM (0: always on disk)
     eval_every: int = 0  # also validate every n epochs (not timed); 0: at the end only
-    median_rule: bool = True  # False: ablation, drop whenever eq. 5.4 finds candidates
+    rule: Rule = DEFAULT_RULE  # the median rule's variant (score.RULES; "none": ablation)
+    lr_steps: tuple[int, ...] = ()  # multiply lr by lr_gamma after these epochs
+    lr_gamma: float = 0.1
 
     def __post_init__(self) -> None:
         if self.strategy not in STRATEGIES:
@@ -85,6 +92,10 @@ class TrainConfig:
             raise ValueError(f"need 0 < warmup ({self.warmup}) < epochs ({self.epochs})")
         if self.schedule is not None and self.strategy == "sgd":
             raise ValueError("sgd takes no drop/freeze schedule")
+
+    def lr_at(self, epoch: int) -> float:
+        """The learning rate of (1-based) ``epoch``."""
+        return self.lr * self.lr_gamma ** sum(1 for s in self.lr_steps if epoch > s)
 
 
 @dataclass(frozen=True, slots=True)
@@ -100,25 +111,38 @@ class EpochLog:
     trainable_params: int
     accuracy: float | None = None  # when validated (eval_every)
     decision: DropDecision | None = None  # taken at the end of this epoch
+    tail_seconds: float = 0.0  # drop: reading the cache; freeze: the frozen units' forward
+    cache_bytes: int = 0  # the feature cache this epoch read (drop), on disk or in RAM
+    lr: float = 0.0
 
 
 @dataclass(frozen=True, slots=True)
 class TrainResult:
     strategy: Strategy
     time_s: float  # wall clock, all training epochs (caching included, validation not)
-    accuracy: float  # % on the test split, full model
+    accuracy: float  # % on the test split, full model, after the last epoch
     epochs: int
     warmup: int
     seed: int
     dropped_at: dict[str, int]
     log: list[EpochLog] = field(default_factory=list)
+    rule: Rule | None = None  # None: sgd, or a replayed schedule
 
     @property
     def cpu_s(self) -> float:
         return sum(e.cpu_seconds for e in self.log)
 
+    @property
+    def best_accuracy(self) -> float:
+        """The best accuracy over the validated epochs (the last one included)."""
+        return max([self.accuracy, *(e.accuracy for e in self.log if e.accuracy is not None)])
+
     def to_json(self) -> dict[str, Any]:
-        return {**dataclasses.asdict(self), "cpu_s": self.cpu_s}
+        return {
+            **dataclasses.asdict(self),
+            "cpu_s": self.cpu_s,
+            "best_accuracy": self.best_accuracy,
+        }
 
 
 def evaluate(model: BlockModel, data: ImageData, batch_size: int = 256) -> float:
@@ -174,112 +198,146 @@ class _Costs:
         return self._macs[start]
 
 
+@dataclass(frozen=True, slots=True)
+class _EpochCost:
+    """What :func:`_train_epoch` measured besides the loss."""
+
+    loss: float
+    tail_seconds: float
+
+
 def train(model: BlockModel, data: DataSplit, config: TrainConfig) -> TrainResult:
     """Train ``model`` in place with ``config.strategy``; returns timings and accuracy."""
-    torch.manual_seed(config.seed)  # dropout masks (TIMR's fc5 / head)
-    shuffle = torch.Generator().manual_seed(config.seed)
-    optimiser = torch.optim.SGD(
-        model.parameters(),
-        lr=config.lr,
-        momentum=config.momentum,
-        weight_decay=config.weight_decay,
-    )
-    floor = config.dense_floor if config.dense_floor is not None else model.dense_floor
-    costs = _Costs(model, data.train.batch(torch.arange(1)))
-    images = ImageSource(data.train)
-    source: BatchSource = images
-    source_cut = 0  # the cut ``source`` feeds (0: images)
-    cut = 0
-    dropped_at: dict[str, int] = {}
-    dropped_scores: list[float] = []
-    log: list[EpochLog] = []
-    cached_this_epoch = False
-    n_all = count_parameters(model.units)
+    run = _Run(model, data, config)
     try:
         for epoch in range(1, config.epochs + 1):
-            start, cpu_start = time.perf_counter(), time.process_time()
-            cache_s = 0.0
-            cached_this_epoch = False
-            if config.strategy == "drop" and cut > source_cut:
-                t0 = time.perf_counter()
-                new = _extend_cache(model, source, source_cut, cut, config)
-                if isinstance(source, FeatureCache):
-                    source.close()
-                source, source_cut, cached_this_epoch = new, cut, True
-                cache_s = time.perf_counter() - t0
-            split = Split(model, cut)
-            model.train()
-            set_tail_trainable(split)
-            deciding = config.strategy != "sgd" and epoch > config.warmup
-            stats = GradientStats(scored_layers(split)) if deciding else None
-            loss = _train_epoch(
-                model,
-                split,
-                source,
-                source_cut,
-                data.train,
-                optimiser,
-                stats,
-                shuffle,
-                config.batch_size,
-            )
-            seconds = time.perf_counter() - start
-            cpu_seconds = time.process_time() - cpu_start
-            decision = None
-            if (
-                stats is not None
-                and not cached_this_epoch
-                and epoch < config.epochs
-                and len(model) - cut > floor
-                and config.schedule is None
-            ):
-                decision = decide(
-                    list(stats.scores().values()),
-                    dropped_scores if config.median_rule else [],
-                )
-                for name in model.names[cut : cut + decision.n_drop]:
-                    dropped_at[name] = epoch
-                dropped_scores.extend(decision.dropped_scores)
-                cut += decision.n_drop
-            if config.schedule is not None:
-                new_cut = replayed_cut(model, config.schedule, epoch)
-                for name in model.names[cut:new_cut]:
-                    dropped_at[name] = epoch
-                cut = max(cut, new_cut)
-            runs_from = split.cut if config.strategy == "drop" else 0
-            acc = None
-            if config.eval_every and epoch % config.eval_every == 0:
-                acc = evaluate(model, data.test)
-            log.append(
-                EpochLog(
-                    epoch=epoch,
-                    seconds=seconds,
-                    cpu_seconds=cpu_seconds,
-                    cache_seconds=cache_s,
-                    loss=loss,
-                    cut=split.cut,
-                    forward_macs=costs.macs(runs_from),
-                    forward_params=count_parameters(model.units[runs_from:]),
-                    trainable_params=n_all - count_parameters(model.units[: split.cut]),
-                    accuracy=acc,
-                    decision=decision,
-                )
-            )
+            run.epoch(epoch)
     finally:
-        if isinstance(source, FeatureCache):
-            source.close()
-        for p in model.parameters():
-            p.requires_grad_(True)
+        run.close()
     return TrainResult(
         strategy=config.strategy,
-        time_s=sum(e.seconds for e in log),
+        time_s=sum(e.seconds for e in run.log),
         accuracy=evaluate(model, data.test),
         epochs=config.epochs,
         warmup=config.warmup,
         seed=config.seed,
-        dropped_at=dropped_at,
-        log=log,
+        dropped_at=run.dropped_at,
+        log=run.log,
+        rule=config.rule if config.strategy != "sgd" and config.schedule is None else None,
     )
+
+
+class _Run:
+    """The state of one training run between epochs: the cut, the source, the decisions."""
+
+    def __init__(self, model: BlockModel, data: DataSplit, config: TrainConfig) -> None:
+        torch.manual_seed(config.seed)  # dropout masks (TIMR's fc5 / head)
+        self.model, self.data, self.config = model, data, config
+        self.shuffle = torch.Generator().manual_seed(config.seed)
+        self.optimiser = torch.optim.SGD(
+            model.parameters(),
+            lr=config.lr,
+            momentum=config.momentum,
+            weight_decay=config.weight_decay,
+        )
+        self.floor = config.dense_floor if config.dense_floor is not None else model.dense_floor
+        self.costs = _Costs(model, data.train.batch(torch.arange(1)))
+        self.source: BatchSource = ImageSource(data.train)
+        self.source_cut = 0  # the cut ``source`` feeds (0: images)
+        self.cut = 0
+        self.dropped_at: dict[str, int] = {}
+        self.dropped_scores: list[float] = []
+        self.log: list[EpochLog] = []
+        self.n_all = count_parameters(model.units)
+
+    def epoch(self, epoch: int) -> None:
+        """Train one epoch (caching first if a drop is pending), then decide and log."""
+        config = self.config
+        start, cpu_start = time.perf_counter(), time.process_time()
+        lr = config.lr_at(epoch)
+        for group in self.optimiser.param_groups:
+            group["lr"] = lr
+        cache_s = self._update_cache()
+        split = Split(self.model, self.cut)
+        self.model.train()
+        set_tail_trainable(split)
+        deciding = config.strategy != "sgd" and epoch > config.warmup
+        stats = GradientStats(scored_layers(split)) if deciding else None
+        cost = _train_epoch(
+            self.model,
+            split,
+            self.source,
+            self.source_cut,
+            self.data.train,
+            self.optimiser,
+            stats,
+            self.shuffle,
+            config.batch_size,
+        )
+        seconds = time.perf_counter() - start
+        cpu_seconds = time.process_time() - cpu_start
+        decision = None
+        if stats is not None and cache_s == 0.0 and config.schedule is None:
+            decision = self._decide(epoch, stats)
+        if config.schedule is not None:
+            self._replay(epoch)
+        runs_from = split.cut if config.strategy == "drop" else 0
+        acc = None
+        if config.eval_every and epoch % config.eval_every == 0:
+            acc = evaluate(self.model, self.data.test)
+        self.log.append(
+            EpochLog(
+                epoch=epoch,
+                seconds=seconds,
+                cpu_seconds=cpu_seconds,
+                cache_seconds=cache_s,
+                loss=cost.loss,
+                cut=split.cut,
+                forward_macs=self.costs.macs(runs_from),
+                forward_params=count_parameters(self.model.units[runs_from:]),
+                trainable_params=self.n_all - count_parameters(self.model.units[: split.cut]),
+                accuracy=acc,
+                decision=decision,
+                tail_seconds=cost.tail_seconds,
+                cache_bytes=self.source.nbytes if isinstance(self.source, FeatureCache) else 0,
+                lr=lr,
+            )
+        )
+
+    def _update_cache(self) -> float:
+        """``drop`` with a pending drop: extend the cache to the new cut; its seconds (or 0)."""
+        if self.config.strategy != "drop" or self.cut <= self.source_cut:
+            return 0.0
+        t0 = time.perf_counter()
+        new = _extend_cache(self.model, self.source, self.source_cut, self.cut, self.config)
+        if isinstance(self.source, FeatureCache):
+            self.source.close()
+        self.source, self.source_cut = new, self.cut
+        return max(time.perf_counter() - t0, 1e-9)
+
+    def _decide(self, epoch: int, stats: GradientStats) -> DropDecision | None:
+        """Lines 24-35 of Algorithm 2 at the end of ``epoch`` (not the last, above ``L0``)."""
+        if epoch >= self.config.epochs or len(self.model) - self.cut <= self.floor:
+            return None
+        decision = decide(list(stats.scores().values()), self.dropped_scores, self.config.rule)
+        for name in self.model.names[self.cut : self.cut + decision.n_drop]:
+            self.dropped_at[name] = epoch
+        self.dropped_scores.extend(decision.dropped_scores)
+        self.cut += decision.n_drop
+        return decision
+
+    def _replay(self, epoch: int) -> None:
+        assert self.config.schedule is not None
+        new_cut = replayed_cut(self.model, self.config.schedule, epoch)
+        for name in self.model.names[self.cut : new_cut]:
+            self.dropped_at[name] = epoch
+        self.cut = max(self.cut, new_cut)
+
+    def close(self) -> None:
+        if isinstance(self.source, FeatureCache):
+            self.source.close()
+        for p in self.model.parameters():
+            p.requires_grad_(True)
 
 
 def _extend_cache(
@@ -307,16 +365,20 @@ def _train_epoch(
     stats: GradientStats | None,
     shuffle: torch.Generator,
     batch_size: int,
-) -> float:
-    """One pass over ``source`` in a seeded order; returns the mean loss."""
+) -> _EpochCost:
+    """One pass over ``source`` in a seeded order; the mean loss and the tail's seconds."""
     order = torch.randperm(len(source), generator=shuffle)
-    total, batches = 0.0, 0
+    total, batches, tail_s = 0.0, 0, 0.0
+    timed_tail = split.cut > 0
     for start in range(0, len(order), batch_size):
         idx = order[start : start + batch_size]
+        t0 = time.perf_counter()
         carry = source.get(idx)
         if split.cut > source_cut:  # freeze: frozen units still run, without autograd
             with torch.no_grad():
                 carry = model.run(carry, source_cut, split.cut)
+        if timed_tail:
+            tail_s += time.perf_counter() - t0
         logits = model.run(carry, split.cut)[0]
         loss = F.cross_entropy(logits, data.labels[idx])
         optimiser.zero_grad(set_to_none=True)
@@ -326,4 +388,4 @@ def _train_epoch(
         optimiser.step()
         total += loss.item()
         batches += 1
-    return total / max(batches, 1)
+    return _EpochCost(total / max(batches, 1), tail_s)
