@@ -49,7 +49,7 @@ Rule = Literal["thesis", "raw", "lead", "positive", "none"]
 RULES: tuple[Rule, ...] = ("thesis", "raw", "lead", "positive", "none")
 #: The rule ``timr fasttrain`` and the benchmark use unless told otherwise: picked by the
 #: 3-seed benchmark (docs/results.md, "Fast training by layer dropping").
-DEFAULT_RULE: Rule = "lead"
+DEFAULT_RULE: Rule = "positive"
 
 
 def layer_score(sum_grad: Iterable[torch.Tensor], sum_abs_grad: Iterable[torch.Tensor]) -> float:
