@@ -20,6 +20,10 @@ XYWH = tuple[float, float, float, float]
 #: Overlays float this far (scene units = pixels) in front of the image.
 OVERLAY_Z = -0.5
 MIN_BOX_PX = 2.0  # a drag smaller than this is a click, not a box
+#: The near clipping plane sits at this fraction of the fitted camera distance (so the
+#: closest zoom shows 1/50 of the fitted view: min orbit distance twice the near plane).
+NEAR_FRACTION = 0.01
+FAR_FACTOR = 20.0  # the far plane, as a multiple of the camera's distance
 
 
 @dataclass(frozen=True, slots=True)
@@ -77,6 +81,21 @@ class FrameGeometry:
         fit_h = (self.height / 2) / half
         fit_w = (self.width / 2) / (half * max(aspect, 1e-3))
         return max(fit_h, fit_w) * margin
+
+
+def clip_planes(fit_distance: float, distance: float = 0.0) -> tuple[float, float]:
+    """``(near, far)`` clipping planes for a camera fitted at ``fit_distance`` from the frame
+    and now at ``distance`` (zoomed out further: the far plane follows).
+
+    viser's defaults (0.01, 1000) clip every frame taller than ~340 px: with the 20 degree
+    field of view a 480-px-high frame is fitted ~1.4k units away. The near plane scales
+    with the distance too, which keeps the depth buffer fine enough (about
+    ``d / (NEAR_FRACTION * 2**24)`` units at distance ``d``: 0.04 px for a 2160-px-high
+    frame in a landscape canvas, 0.13 px in a narrow one) for the overlays half a pixel in
+    front of the image."""
+    near = fit_distance * NEAR_FRACTION
+    far = max(fit_distance, distance) * FAR_FACTOR
+    return near, far
 
 
 def cxcywh_to_xywh(box: np.ndarray) -> XYWH:

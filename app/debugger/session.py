@@ -31,6 +31,7 @@ from app.db import ACTIVE, RunRecord, VideoRecord
 from app.debugger.geometry import (
     XYWH,
     FrameGeometry,
+    clip_planes,
     cxcywh_to_xywh,
     cxcywh_to_xywh_array,
     iou_xywh,
@@ -105,6 +106,7 @@ class Session:
         self._failure_labels: tuple[str, ...] | None = ()
         self._ticks = 0
         self._aspect = 0.0
+        self._fit_distance = 1.0  # the camera distance of the last fit (scene units)
         self._iteration_shown: Any = None  # the IterationView drawn last
         self._shown: tuple[str, int] | None = None  # (video, frame) in the image node
         self._build_gui()
@@ -291,12 +293,17 @@ class Session:
         assert self.video is not None
         scene = self.client.scene
         scene.set_up_direction("-y")
+        # The last video's overlays are children of the old image node, which a new node
+        # of the same name does not take away in the browser: remove them first.
+        for lines in self._lines.values():
+            if lines.handle is not None:
+                lines.handle.remove()
+        self._lines = {}
         blank = np.zeros((self.video.height, self.video.width, 3), np.uint8)
         self._image = scene.add_image(
             "/frame", blank, self.video.width, self.video.height, format="jpeg"
         )
         self._shown = None
-        self._lines = {}
         image = self._image
 
         @image.on_drag("left")
@@ -310,7 +317,11 @@ class Session:
         aspect = cam.aspect if cam.aspect > 0 else 1.5
         self._aspect = aspect
         d = self.geom.camera_distance(aspect, FOV)
+        self._fit_distance = d
+        near, far = clip_planes(d)
         with self.client.atomic():
+            cam.near, cam.far = near, far
+            cam.min_orbit_distance = 2 * near  # no zooming through the near plane
             cam.up_direction = (0.0, -1.0, 0.0)
             cam.fov = FOV
             cam.position = (0.0, 0.0, -d)  # the position first: it drags look_at along
@@ -331,6 +342,8 @@ class Session:
         facing = dist > 0 and view[2] / dist > math.cos(math.radians(0.5))
         facing = facing and bool(np.allclose(up, (0.0, -1.0, 0.0), atol=1e-3))
         if facing and abs(camera.aspect - self._aspect) <= 1e-3:
+            if dist > camera.far / 2:  # zoomed far out: keep the frame inside the far plane
+                camera.far = clip_planes(self._fit_distance, dist)[1]
             return
         with self.lock:
             self.fit_camera()

@@ -12,6 +12,7 @@ import pytest
 
 from app.debugger.geometry import (
     FrameGeometry,
+    clip_planes,
     cxcywh_to_xywh_array,
     iou_xywh,
     score_colors,
@@ -142,6 +143,18 @@ def test_camera_distance_fits_both_sides():
     wide = g.camera_distance(3.0, fov, margin=1.0)  # a wide canvas: height decides
     assert wide == pytest.approx(240 / math.tan(fov / 2))
     assert tall == pytest.approx(320 / (math.tan(fov / 2) * 0.5))
+
+
+@pytest.mark.parametrize("size", [(160, 120), (640, 480), (1920, 1080), (3840, 2160), (1080, 1920)])
+@pytest.mark.parametrize("aspect", [0.5, 1.195, 1.4, 3.0])
+def test_clip_planes_keep_every_frame_size_visible(size, aspect):
+    """The fitted frame lies between the planes, with room to zoom in and out (viser's
+    default far plane, 1000, clipped everything taller than ~340 px)."""
+    d = FrameGeometry(*size).camera_distance(aspect, math.radians(20))
+    near, far = clip_planes(d)
+    assert near <= d / 50 and far >= 10 * d
+    assert d / near * 2**-24 * d < 0.25  # depth resolution at the frame (px) < overlay gap / 2
+    assert clip_planes(d, 30 * d)[1] >= 300 * d  # zoomed out: the far plane follows
 
 
 def test_iou_and_colours():
