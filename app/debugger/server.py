@@ -65,7 +65,7 @@ class Debugger:
         log.info("viser debugger on %s", self.url)
 
     def _connect(self, client: viser.ClientHandle) -> None:
-        session = Session(self, client)
+        session = Session(self, client)  # the debugger is the session's Host
         with self._sessions_lock:
             self.sessions[client.client_id] = session
 

@@ -247,7 +247,7 @@ def test_drag_box_starts_run_with_that_box(env):
         what=f"selection {env.session.selection} ~ {target}",
     )
     env.shot("drag_box")
-    env.session.max_frames.value = RUN_FRAMES  # a short run (CPU time on shared machines)
+    env.session.panel.max_frames.value = RUN_FRAMES  # a short run (CPU time on shared machines)
     env.page.get_by_role("button", name="Start run from this frame").click()
     run = wait_until(lambda: env.new_runs(known), what="a new run")[0]
     assert run.start_frame == 0 and run.frames_total == RUN_FRAMES
@@ -317,7 +317,7 @@ def test_compare_runs_and_exports(env):
     env.session.set_frame(2)
     env.wait_status(2)
     # Pick the run started by the drag test (frames 0-3) in the "Compare with" dropdown.
-    dropdown = env.page.locator(f"[id='{env.session.compare_dd._impl.uuid}']")
+    dropdown = env.page.locator(f"[id='{env.session.panel.compare_dd._impl.uuid}']")
     dropdown.click()
     env.page.get_by_role("option", name=re.compile(rf"^{other.id[:8]} ")).click()
     wait_until(lambda: env.session.compare is not None, what="the compared run")

@@ -281,7 +281,7 @@ def test_frame_and_box_where_a_person_sees_them(env, name, viewport):
     mouse.up()
     tolerance = POS_TOLERANCE_PX / sx  # in frame pixels
     deadline = 100
-    fields = (session.box_x, session.box_y, session.box_w, session.box_h)
+    fields = session.panel.box_fields
     while deadline and (  # the fields are written when the drag ends
         session.selection is None
         or not np.allclose(session.selection, target, atol=tolerance, rtol=0)

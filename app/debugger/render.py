@@ -1,0 +1,198 @@
+"""What a tab shows for its current (video, frame, iteration, runs): the frame, the box
+overlays, the frame's text, the probability table and the confidence curve.
+
+Colours on the frame: cyan the run's final box, orange the selected iteration's input box
+and magenta its output box (thin grey: every step of the frame), green ground truth,
+yellow the compared run, white the box you dragged (the one a run or correction uses),
+re-detection candidates blue (low score) to red (high) with the chosen one in white.
+"""
+
+from __future__ import annotations
+
+import time
+from typing import TYPE_CHECKING, Any
+
+import numpy as np
+
+from app.debugger.geometry import (
+    XYWH,
+    cxcywh_to_xywh,
+    cxcywh_to_xywh_array,
+    iou_xywh,
+    score_colors,
+)
+from app.debugger.model import iteration_view, probability_html
+
+if TYPE_CHECKING:
+    from app.debugger.session import Session
+
+SCORE_BINS = 5  # colour classes of re-detection candidates
+CYAN = (0, 200, 255)
+ORANGE = (255, 150, 0)
+MAGENTA = (255, 0, 255)
+GREY = (170, 170, 170)
+GREEN = (40, 220, 60)
+YELLOW = (255, 230, 0)
+WHITE = (255, 255, 255)
+
+
+def render(s: Session) -> None:
+    """Bring the tab's view up to date (call under ``s.lock``)."""
+    if s.video is None or not s.scene.ready:
+        return
+    t0 = time.perf_counter()
+    panel, draw = s.panel, s.scene.draw
+    with s.lock, s.client.atomic():
+        video, i = s.video, s.frame
+        key = (video.id, i)
+        if s.scene.shown != key:  # iteration steps keep the frame
+            s.scene.show_jpeg(key, s.services.frames.jpeg(video, i))
+        ft = None if s.trace is None else s.trace.frames.get(i)
+        _draw_run(s, ft)
+        gt = s.gt_box(i)
+        draw("groundtruth", [] if gt is None else [gt], GREEN, 1.5)
+        cmp_ft = None if s.compare_trace is None else s.compare_trace.frames.get(i)
+        cmp_box = None if cmp_ft is None else cxcywh_to_xywh(cmp_ft.box)
+        draw("compare", [] if cmp_box is None else [cmp_box], YELLOW, 2.0)
+        draw("selection", [] if s.selection is None else [s.selection], WHITE, 1.0)
+        panel.frame_info.content = frame_text(s, ft, gt, cmp_ft, cmp_box)
+        move_curve_marker(s)
+        # Written last: the page shows "frame N" once the whole update has arrived.
+        shown = s.iteration_shown if ft is not None else None
+        step = "" if shown is None else f" · iteration {shown.index + 1} / {shown.count}"
+        panel.status.content = f"frame {i} / {video.frames - 1}{step}"
+    s.render_seconds.append(time.perf_counter() - t0)
+    del s.render_seconds[:-1000]
+
+
+def _draw_run(s: Session, ft: Any) -> None:
+    draw, panel = s.scene.draw, s.panel
+    if ft is None:
+        for layer in ("final", "steps", "iter_in", "iter_out"):
+            draw(layer, [], WHITE, 1.0)
+        _draw_candidates(s, None)
+        with s.quiet():
+            panel.iter_slider.disabled = True
+        panel.probabilities.content = probability_html(None)
+        return
+    draw("final", [cxcywh_to_xywh(ft.box)], CYAN, 2.0)
+    header = None if s.trace is None else s.trace.header
+    n = len(ft.iterations)
+    k = n - 1 if s.iteration < 0 or s.iteration >= n else s.iteration
+    view = iteration_view(header, ft, k)
+    with s.quiet():
+        panel.iter_slider.max = max(1, n - 1)
+        panel.iter_slider.value = max(0, k)
+        panel.iter_slider.disabled = n <= 1
+    if view is None:
+        draw("steps", [], GREY, 1.0)
+        draw("iter_in", [], ORANGE, 1.5)
+        draw("iter_out", [], MAGENTA, 2.5)
+    else:
+        steps = [cxcywh_to_xywh(it.box_out) for it in ft.iterations]
+        draw("steps", steps, GREY, 1.0)
+        draw("iter_in", [view.box_in], ORANGE, 1.5)
+        draw("iter_out", [view.box_out], MAGENTA, 2.5)
+    panel.probabilities.content = probability_html(view)
+    _draw_candidates(s, ft.redetection)
+    s.iteration_shown = view
+
+
+def _draw_candidates(s: Session, red: Any) -> None:
+    """Re-detection candidates in :data:`SCORE_BINS` layers, one colour each (blue: low
+    score, red: high; per-vertex colours came out washed-out), the chosen one white."""
+    draw = s.scene.draw
+    if red is None or len(red.scores) == 0:
+        for b in range(SCORE_BINS):
+            draw(f"candidates{b}", [], WHITE, 1.5)
+        draw("chosen", [], WHITE, 3.0)
+        return
+    boxes = cxcywh_to_xywh_array(red.candidates)
+    scores = np.nan_to_num(np.asarray(red.scores, dtype=np.float64), nan=0.0)
+    bins = np.clip((scores * SCORE_BINS).astype(int), 0, SCORE_BINS - 1)
+    colours = score_colors((np.arange(SCORE_BINS) + 0.5) / SCORE_BINS)
+    for b in range(SCORE_BINS):
+        members = [tuple(float(v) for v in box) for box in boxes[bins == b]]
+        colour = tuple(int(c) for c in colours[b])
+        draw(f"candidates{b}", members, colour, 1.5)  # type: ignore[arg-type]
+    chosen = boxes[min(max(red.chosen, 0), len(boxes) - 1)]
+    draw("chosen", [tuple(float(v) for v in chosen)], WHITE, 3.0)  # type: ignore[list-item]
+
+
+def frame_text(s: Session, ft: Any, gt: XYWH | None, cmp_ft: Any, cmp_box: XYWH | None) -> str:
+    lines: list[str] = []
+    if ft is None:
+        lines.append("not traced by the selected run" if s.trace is not None else "")
+    else:
+        box = cxcywh_to_xywh(ft.box)
+        view = s.iteration_shown
+        lines.append(
+            f"q={ft.confidence:.3f} · {len(ft.iterations)} iteration(s)"
+            + (" · **FAILED**" if ft.failed else "")
+            + (" · re-detection" if ft.redetection is not None else "")
+        )
+        lines.append("box " + ", ".join(f"{v:.1f}" for v in box))
+        if view is not None:
+            pairs = zip(view.groups, view.chosen_names, strict=True)
+            chosen = ", ".join(f"{g}={a}" for g, a in pairs)
+            lines.append(
+                f"iteration {view.index + 1}/{view.count}: {chosen} (q_in={view.confidence:.2f})"
+            )
+        if ft.redetection is not None and len(ft.redetection.scores):
+            red = ft.redetection
+            best = min(max(red.chosen, 0), len(red.scores) - 1)
+            lines.append(
+                f"re-detection: {len(red.scores)} candidates, chosen #{best} "
+                f"score {float(red.scores[best]):.2f}, search x{red.search_scale:.2f}"
+            )
+        if ft.update is not None:
+            u = ft.update
+            lines.append(
+                f"update: {u.reason} from {u.memory} memory ({u.memory_frames} frames, "
+                f"{u.positives}+/{u.negatives}-)"
+            )
+        if gt is not None:
+            lines.append(f"IoU with ground truth {iou_xywh(box, gt):.2f}")
+        if cmp_ft is not None and cmp_box is not None:
+            lines.append(
+                f"compared run: q={cmp_ft.confidence:.3f}, IoU between runs "
+                f"{iou_xywh(box, cmp_box):.2f}"
+            )
+    return "  \n".join(x for x in lines if x)
+
+
+def update_curve(s: Session) -> None:
+    """The confidence (and compared run, IoU with ground truth) curve of the whole run."""
+    if s.video is None:
+        return
+    n = max(2, s.video.frames)
+    x = np.arange(n, dtype=np.float64)
+    conf = np.full(n, np.nan)
+    if s.trace is not None:
+        for i, ft in s.trace.frames.items():
+            if 0 <= i < n:
+                conf[i] = ft.confidence
+    other = np.full(n, np.nan)
+    if s.compare_trace is not None:
+        for i, ft in s.compare_trace.frames.items():
+            if 0 <= i < n:
+                other[i] = ft.confidence
+    iou = np.full(n, np.nan)
+    gt = s.groundtruth
+    if s.trace is not None and gt is not None:
+        for i, ft in s.trace.frames.items():
+            if 0 <= i < min(n, len(gt)) and np.isfinite(gt[i]).all():
+                iou[i] = iou_xywh(cxcywh_to_xywh(ft.box), gt[i])
+    s.curve_data = (x, conf, other, iou)
+    move_curve_marker(s)
+
+
+def move_curve_marker(s: Session) -> None:
+    if s.curve_data is None:
+        update_curve(s)
+        return
+    x, conf, other, iou = s.curve_data
+    marker = np.full(len(x), np.nan)
+    if 0 <= s.frame < len(x):
+        marker[s.frame] = conf[s.frame] if np.isfinite(conf[s.frame]) else 0.0
+    s.panel.curve.data = (x, conf, other, iou, marker)
