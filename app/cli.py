@@ -32,11 +32,14 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+import torch
 from tqdm import tqdm
 
+from tracker_core.backbones import BACKBONES
 from tracker_core.boxes import Box, iou_cxcywh, xywh_to_cxcywh
 from tracker_core.datasets import Sequence, SequenceError, load_sequences, write_otb_boxes
 from tracker_core.evaluation import PROTOCOLS, EvalConfig, format_table, run_evaluation
+from tracker_core.params import TrackerParams, with_overrides
 from tracker_core.peers import PEERS
 from tracker_core.runner import boxes_xywh, create_tracker, trace_header, track_sequence
 from tracker_core.synthetic import SyntheticConfig, make_sequence
@@ -116,10 +119,18 @@ def cmd_track(args: argparse.Namespace) -> int:
         raise SystemExit(str(exc)) from None
     box = _initial_box(seq, args.box, args.start_frame)
     _check_box_in_frame(box, seq)
-    setup = create_tracker(args.mode, args.weights, args.seed)
+    try:
+        params = with_overrides(TrackerParams(mode=args.mode), args.set)
+        setup = create_tracker(args.mode, args.weights, args.seed, params, args.backbone)
+    except ValueError as exc:
+        raise SystemExit(f"timr track: {exc}") from None
+    threads = args.threads or torch.get_num_threads()
+    torch.set_num_threads(threads)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
-    header = trace_header(setup, source=str(args.source), start_frame=args.start_frame)
+    header = trace_header(
+        setup, source=str(args.source), start_frame=args.start_frame, threads=threads
+    )
     frames: list[FrameTrace] = []
     n = len(seq) - args.start_frame
     if args.max_frames is not None:
@@ -142,7 +153,9 @@ def cmd_track(args: argparse.Namespace) -> int:
     bar.close()
     write_otb_boxes(out / "boxes.txt", boxes_xywh(frames))
     summary = summarise(seq, frames, args.start_frame, t_track)
-    summary.update({"mode": args.mode, "seed": args.seed, "weights": setup.weights})
+    summary.update(
+        {"mode": args.mode, "seed": args.seed, "weights": setup.weights, "threads": threads}
+    )
     (out / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
     line = (
         f"{seq.name}: {summary['frames']} frames, {summary['fps']:.1f} fps, "
@@ -176,8 +189,35 @@ def parse_trackers(text: str) -> tuple[str, ...]:
     return names
 
 
+def add_timr_options(parser: argparse.ArgumentParser) -> None:
+    """What picks a TIMR variant: the trunk (for 'random' weights), parameters, threads."""
+    parser.add_argument(
+        "--backbone",
+        choices=tuple(BACKBONES),
+        default=None,
+        help="trunk under --weights random (default vggm); a checkpoint names its own",
+    )
+    parser.add_argument(
+        "--set",
+        action="append",
+        default=[],
+        metavar="KEY=VALUE",
+        help="override a tracker parameter (tracker_core.params.TrackerParams); repeatable",
+    )
+    parser.add_argument(
+        "--threads",
+        type=int,
+        default=None,
+        help="torch threads per run (recorded with the results; default: cores / jobs)",
+    )
+
+
 def cmd_eval(args: argparse.Namespace) -> int:
     try:
+        # only a --set makes a variant: without one the run keeps EvalConfig's default
+        variant: dict[str, Any] = (
+            {"timr_params": with_overrides(TrackerParams(), args.set)} if args.set else {}
+        )
         config = EvalConfig(
             roots=tuple(args.root),
             trackers=args.trackers,
@@ -189,7 +229,10 @@ def cmd_eval(args: argparse.Namespace) -> int:
             nano_dir=args.nano_dir,
             jobs=args.jobs,
             ray_address=args.ray,
+            backbone=args.backbone,
+            threads=args.threads,
             progress=not args.quiet,
+            **variant,
         )
         result = run_evaluation(config)
     except (SequenceError, ValueError, RuntimeError) as exc:
@@ -242,6 +285,7 @@ def _add_eval(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     ev.add_argument("--protocol", choices=tuple(PROTOCOLS), default="otb")
     ev.add_argument("--out", type=Path, required=True)
     ev.add_argument("--quiet", action="store_true", help="no progress bar")
+    add_timr_options(ev)
     ev.set_defaults(func=cmd_eval)
 
 
@@ -282,6 +326,7 @@ def build_parser() -> argparse.ArgumentParser:
         "--rrd", type=Path, default=None, help="also write a Rerun recording (.rrd) to FILE"
     )
     track.add_argument("--quiet", action="store_true", help="no progress bar")
+    add_timr_options(track)
     track.set_defaults(func=cmd_track)
     _add_eval(sub)
     add_train_parser(sub)

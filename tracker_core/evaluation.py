@@ -111,6 +111,10 @@ class EvalConfig:
     vot_burnin: int = 10  # frames after a (re)init left out of accuracy
     eao_interval: tuple[int, int] = (100, 356)  # VOT2017/2018
     timr_params: TrackerParams | None = None  # a TIMR variant (None: the thesis defaults)
+    backbone: str | None = None  # with weights "random": the trunk (None: VGG-M)
+    # torch and OpenCV threads per run (None: cores // jobs). A seed gives other boxes on
+    # another thread count (float sums in another order), so it is recorded in every result.
+    threads: int | None = None
     progress: bool = True
 
     def __post_init__(self) -> None:
@@ -128,6 +132,8 @@ class EvalConfig:
             raise ValueError(f"protocol must be one of {', '.join(PROTOCOLS)}")
         if self.seeds < 1 or self.jobs < 1:
             raise ValueError("seeds and jobs must be at least 1")
+        if self.threads is not None and self.threads < 1:
+            raise ValueError("threads must be at least 1")
         if self.max_frames is not None and self.max_frames < 1:
             raise ValueError("max_frames must be at least 1")
         if self.vot_skip < 1 or self.vot_burnin < 0:
@@ -141,6 +147,10 @@ class EvalConfig:
 
     def seeds_for(self, tracker: str) -> tuple[int, ...]:
         return tuple(range(self.seeds)) if peer_spec(tracker).stochastic else (0,)
+
+    @property
+    def threads_per_run(self) -> int:
+        return self.threads or max(1, _available_cores() // self.jobs)
 
 
 @dataclass(frozen=True)
@@ -157,6 +167,8 @@ class WorkUnit:
     nano_dir: str | None
     vot_skip: int
     timr_params: TrackerParams | None = None
+    backbone: str | None = None
+    threads: int = 1
 
     @property
     def key(self) -> str:
@@ -170,9 +182,11 @@ class WorkUnit:
             "seed": self.seed,
             "protocol": self.protocol,
             "max_frames": self.max_frames,
+            "threads": self.threads,
         }
         if self.tracker.startswith("timr"):
             s["weights"] = self.weights
+            s["backbone"] = self.backbone
             params = self.timr_params
             s["timr_params"] = None if params is None else dataclasses.asdict(params)
         if self.tracker == "nano":
@@ -309,6 +323,7 @@ def execute_unit(unit: WorkUnit) -> UnitOutput:
     """Run one unit (in any process). Errors come back as :attr:`UnitOutput.error`, so one
     broken sequence does not stop the others."""
     try:
+        _use_threads(unit.threads)
         seq = sequences_under(unit.root)[unit.sequence]
         window = frame_window(seq, unit.max_frames)
         if window is None:
@@ -319,6 +334,7 @@ def execute_unit(unit: WorkUnit) -> UnitOutput:
             weights=Path(unit.weights) if unit.weights else None,
             nano_dir=Path(unit.nano_dir) if unit.nano_dir else None,
             timr_params=unit.timr_params,
+            backbone=unit.backbone,
         )
         reinit = unit.vot_skip if unit.protocol == "vot" else None
         record = run_tracker(peer, seq, *window, reinit_after=reinit)
@@ -365,8 +381,12 @@ def versions() -> dict[str, str]:
     }
 
 
-def _worker_init(threads: int) -> None:
+def _worker_init() -> None:
     _die_with_parent()
+
+
+def _use_threads(threads: int) -> None:
+    """Each unit runs on its recorded thread count, in whatever process it lands."""
     torch.set_num_threads(threads)
     cv2.setNumThreads(threads)
 
@@ -394,12 +414,13 @@ def _available_cores() -> int:
 
 
 def _run_local_pool(units: Sequence[WorkUnit], jobs: int) -> Iterator[UnitOutput]:
-    threads = max(1, _available_cores() // jobs)
+    # Spinning OpenMP waits make workers fight over the cores (docs/tracker.md: a region pass
+    # 962 ms -> 182 ms at load 18); torch reads this when a spawned worker imports it.
+    os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
     pool = ProcessPoolExecutor(
         max_workers=min(jobs, len(units)),
         mp_context=multiprocessing.get_context("spawn"),  # no fork after torch threads
         initializer=_worker_init,
-        initargs=(threads,),
     )
     try:
         futures = [pool.submit(execute_unit, u) for u in units]
@@ -418,9 +439,7 @@ def _run_ray_pool(units: Sequence[WorkUnit], address: str, jobs: int) -> Iterato
     started_here = not ray.is_initialized()
     processes = min(jobs, len(units)) if jobs > 1 else None
     try:
-        with Pool(
-            processes=processes, initializer=_worker_init, initargs=(1,), ray_address=address
-        ) as pool:
+        with Pool(processes=processes, initializer=_worker_init, ray_address=address) as pool:
             yield from pool.imap_unordered(execute_unit, units)
     finally:
         if started_here and ray.is_initialized():
@@ -530,6 +549,8 @@ def plan_units(config: EvalConfig, data: Dataset) -> list[WorkUnit]:
             nano_dir=str(config.nano_dir) if config.nano_dir else None,
             vot_skip=config.vot_skip,
             timr_params=config.timr_params,
+            backbone=config.backbone,
+            threads=config.threads_per_run,
         )
         for protocol in config.protocols
         for tracker in config.trackers

@@ -53,19 +53,24 @@ def calibration_crops(seed: int = 0, n: int = _CALIBRATION_CROPS) -> np.ndarray:
 
 
 @functools.lru_cache(maxsize=4)
-def _random_state(seed: int) -> dict[str, torch.Tensor]:
-    net = TIMRNet(ModelConfig())
+def _random_state(seed: int, backbone: str) -> dict[str, torch.Tensor]:
+    net = TIMRNet(ModelConfig(backbone=backbone))
     random_backbone_init(net, seed)
-    calibrate_backbone(net.backbone, to_input(calibration_crops(seed)))
+    if backbone == "vggm":
+        calibrate_backbone(net.vgg_backbone, to_input(calibration_crops(seed)))
     return {k: v.clone() for k, v in net.state_dict().items()}
 
 
-def random_checkpoint(seed: int = RANDOM_BACKBONE_SEED) -> Checkpoint:
-    """The calibrated random backbone (and random conv4-fc5) as a checkpoint."""
+def random_checkpoint(seed: int = RANDOM_BACKBONE_SEED, backbone: str = "vggm") -> Checkpoint:
+    """No offline training: seeded random conv4-fc5 over ``backbone``.
+
+    For VGG-M the conv1-conv3 weights are random too (calibrated, see above); the ImageNet
+    trunks (``lite0``...) keep their ImageNet weights.
+    """
     return Checkpoint(
-        config=ModelConfig(),
-        state_dict=dict(_random_state(seed)),
-        meta={"kind": "random-backbone", "seed": seed},
+        config=ModelConfig(backbone=backbone),
+        state_dict=dict(_random_state(seed, backbone)),
+        meta={"kind": "random-backbone" if backbone == "vggm" else "random-head", "seed": seed},
     )
 
 
@@ -79,18 +84,24 @@ def default_checkpoint() -> Checkpoint:
 RANDOM = "random"  # a `weights` name: the seeded random backbone even when a model ships
 
 
-def load_network(weights: Path | str | None, mode: Mode) -> tuple[TIMRNet, Checkpoint]:
+def load_network(
+    weights: Path | str | None, mode: Mode, backbone: str | None = None
+) -> tuple[TIMRNet, Checkpoint]:
     """A network ready for online tracking in ``mode``.
 
-    ``weights``: None (the shipped model, else the random backbone), ``"random"`` (the
-    random backbone, no offline training: the baseline rows of docs/results.md), or a
-    checkpoint path.
+    ``weights``: None (the shipped model, else the random backbone), ``"random"`` (no
+    offline training: the baseline rows of docs/results.md), or a checkpoint path.
+    ``backbone`` picks the trunk of ``"random"`` (default VGG-M); a checkpoint names its own,
+    and asking for another one is an error.
     """
-    if weights is None:
-        ckpt = default_checkpoint()
-    elif str(weights) == RANDOM:
-        ckpt = random_checkpoint()
+    if weights is not None and str(weights) == RANDOM:
+        ckpt = random_checkpoint(backbone=backbone or "vggm")
     else:
-        ckpt = load_checkpoint(weights)
+        ckpt = default_checkpoint() if weights is None else load_checkpoint(weights)
+        if backbone is not None and backbone != ckpt.config.backbone:
+            raise ValueError(
+                f"the model {weights or 'default'} uses backbone {ckpt.config.backbone!r}, "
+                f"not {backbone!r} (--backbone applies to --weights random)"
+            )
     net = build_network(ckpt, mode)
     return net, ckpt

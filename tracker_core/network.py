@@ -31,15 +31,24 @@ import torch.nn.functional as F
 from torch import nn
 
 from tracker_core.actions import GROUPS, Mode, STAction
+from tracker_core.backbones import (
+    BACKBONES,
+    FeatureMaps,
+    LiteBackbone,
+    check_backbone,
+    image_tensor,
+)
+from tracker_core.patches import CELL_OFFSET, DENSE_STRIDE, VGG_M_GEOMETRY
 
 CHECKPOINT_FORMAT = "timr-checkpoint"
 CHECKPOINT_VERSION = 1
-FEATURE_SHAPE = (512, 3, 3)
+FEATURE_SHAPE = (512, 3, 3)  # VGG-M's conv3 cells; other backbones: (channels, 3, 3)
 
 
 @dataclass(frozen=True, slots=True)
 class ModelConfig:
     mode: Mode = "mt"
+    backbone: str = "vggm"  # tracker_core.backbones.BACKBONES; older checkpoints: VGG-M
     n_domains: int = 1
     fc_dim: int = 512
     dropout: float = 0.5  # MDNet's dropout before fc5 and the heads
@@ -52,6 +61,9 @@ class ModelConfig:
     def head_shape(self) -> tuple[int, int]:
         """(groups, actions per group) of the Transformation-Net."""
         return (len(GROUPS), 3) if self.mode == "mt" else (1, len(STAction))
+
+    def __post_init__(self) -> None:
+        check_backbone(self.backbone)
 
 
 def local_response_norm(
@@ -97,6 +109,9 @@ def max_pool_3x3(x: torch.Tensor, stride: int) -> torch.Tensor:
 class Backbone(nn.Module):
     """conv1-conv3 of VGG-M; frozen during online tracking."""
 
+    geometry = VGG_M_GEOMETRY
+    channels = FEATURE_SHAPE[0]
+
     def __init__(self, config: ModelConfig) -> None:
         super().__init__()
         self.config = config
@@ -120,13 +135,25 @@ class Backbone(nn.Module):
         x = max_pool_3x3(self._lrn(F.relu(self.conv2(x))), 1)
         return F.relu(F.conv2d(x, self.conv3.weight, self.conv3.bias, dilation=2))
 
+    @torch.no_grad()
+    def dense_maps(self, image: np.ndarray) -> FeatureMaps:
+        """An HxWx3 uint8 search region -> its conv3 map (tracker_core.backbones)."""
+        return FeatureMaps((self.dense(to_input(image)),), (DENSE_STRIDE,), (CELL_OFFSET,))
+
+
+def make_backbone(config: ModelConfig) -> Backbone | LiteBackbone:
+    if config.backbone == "vggm":
+        return Backbone(config)
+    return LiteBackbone(BACKBONES[config.backbone])
+
 
 class TIMRNet(nn.Module):
     def __init__(self, config: ModelConfig) -> None:
         super().__init__()
         self.config = config
-        self.backbone = Backbone(config)
-        self.conv4 = nn.Linear(int(np.prod(FEATURE_SHAPE)), config.fc_dim)  # = 512x3x3 conv
+        self.backbone: Backbone | LiteBackbone = make_backbone(config)
+        # = a Cx3x3 conv over the 3x3 cells
+        self.conv4 = nn.Linear(self.backbone.channels * 9, config.fc_dim)
         self.fc5 = nn.Linear(config.fc_dim, config.fc_dim)
         groups, actions = config.head_shape
         # fc6-fc8 as one linear layer: its per-group blocks are independent softmaxes.
@@ -141,6 +168,13 @@ class TIMRNet(nn.Module):
         self.dropout_generator = torch.Generator().manual_seed(0)
         self.reset_heads(torch.Generator().manual_seed(0))
 
+    @property
+    def vgg_backbone(self) -> Backbone:
+        """The VGG-M conv1-conv3 (random init, calibration, MatConvNet import work on it)."""
+        if not isinstance(self.backbone, Backbone):
+            raise ValueError(f"backbone {self.config.backbone!r} is not VGG-M")
+        return self.backbone
+
     def reset_heads(self, generator: torch.Generator | None = None) -> None:
         """Fresh fc6-fc9 (Algorithm 1, line 1): MDNet's N(0, 0.01) weights, zero bias."""
         with torch.no_grad():
@@ -149,7 +183,7 @@ class TIMRNet(nn.Module):
                 head.bias.zero_()
 
     def embed(self, features: torch.Tensor) -> torch.Tensor:
-        """(N, 512, 3, 3) conv3 features -> (N, fc_dim) fc5 activations."""
+        """(N, C, 3, 3) cell features -> (N, fc_dim) fc5 activations."""
         x = F.relu(self.conv4(features.flatten(1)))
         return F.relu(self.fc5(self.dropout(x)))
 
@@ -176,32 +210,12 @@ class TIMRNet(nn.Module):
         return [p for p in self.parameters() if id(p) not in frozen]
 
 
-def sample_cells(feature_map: torch.Tensor, grid: np.ndarray) -> torch.Tensor:
-    """Bilinear samples of a (1, C, rows, cols) map at (N, 3, 3, 2) cell coords -> (N, C, 3, 3).
-
-    Cells beyond the map take the border value (the region is sized to avoid that).
-    """
-    _, _, rows, cols = feature_map.shape
-    g = torch.as_tensor(grid, dtype=feature_map.dtype)
-    norm = torch.empty_like(g)
-    norm[..., 0] = g[..., 0] * (2.0 / max(cols - 1, 1)) - 1.0
-    norm[..., 1] = g[..., 1] * (2.0 / max(rows - 1, 1)) - 1.0
-    n = g.shape[0]
-    # grid_sample wants (1, H_out, W_out, 2): lay the N boxes' 3x3 grids side by side.
-    flat = norm.permute(1, 0, 2, 3).reshape(1, 3, n * 3, 2)
-    out = F.grid_sample(
-        feature_map, flat, mode="bilinear", padding_mode="border", align_corners=True
-    )  # (1, C, 3, N*3)
-    return out.view(feature_map.shape[1], 3, n, 3).permute(2, 0, 1, 3).contiguous()
-
-
 def to_input(images: np.ndarray) -> torch.Tensor:
     """(N, H, W, 3) or (H, W, 3) uint8 -> (N, 3, H, W) float32, mean-subtracted (MDNet)."""
     arr = np.asarray(images)
     if arr.ndim == 3:
         arr = arr[None]
-    t = torch.from_numpy(np.ascontiguousarray(arr)).permute(0, 3, 1, 2).float()
-    return t - 128.0
+    return image_tensor(arr) - 128.0
 
 
 @torch.no_grad()

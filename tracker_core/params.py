@@ -8,6 +8,7 @@ with ``dataclasses.replace``.
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass
 
 from tracker_core.actions import SIGMA, Mode
@@ -27,6 +28,15 @@ class TrackerParams:
     candidate_scale: float = 1.05  # py-MDNet: scale factor 1.05
     candidate_trans_growth: float = 1.1  # py-MDNet: widen the search while failing ...
     candidate_trans_limit: float = 1.5  # ... up to 1.5
+    # --- candidate proposals before refining (ours, issue 12; 0 = the thesis: refine from
+    # the last box). The Confidence-Net scores this many gaussian candidates around the last
+    # box (the box itself among them) on the frame's shared map, and the refinement starts
+    # from the mean of the best ``proposal_top`` (MDNet's estimate). Cheap: the candidates'
+    # features are reads of the map, only conv4-fc9 run.
+    proposals: int = 0
+    proposal_trans: float = 0.6  # as candidate_trans (py-MDNet): std 0.3 x mean(w, h)
+    proposal_scale: float = 1.05
+    proposal_top: int = 5
     # --- first frame (3.5.5)
     # conv4-fc9 are trained for 30 iterations in the thesis, from offline-trained conv4-fc5;
     # from a random conv4-fc5 (no offline training) 60 is what tracked (ours, see lr_init).
@@ -39,6 +49,9 @@ class TrackerParams:
     # --- per-frame samples stored in the memories (3.5.5)
     frame_negatives: int = 15  # 15 negatives per frame
     frame_transform_samples: int = 27  # ours: one grid sample per composite label
+    # ours (issue 12): MDNet positives (IoU >= positive_iou) around the accepted box, stored
+    # beside the visited boxes (the thesis' only positives, which trail the refinement path)
+    frame_positives: int = 0
     positive_iou: float = 0.7  # SPEC: positives IoU >= 0.7
     negative_iou: float = 0.3  # SPEC: negatives IoU <= 0.3
     # --- memories and updates (3.5.3, Algorithm 1 lines 20-22)
@@ -75,6 +88,7 @@ class TrackerParams:
     cell_stride: float = BOX_CELL_STRIDE  # conv3 cells on the box edges (patches.py)
     search_margin_cells: int = 6  # room (x8 input px) for the box to move within a frame
     max_region_px: int = 427  # cap of a search region side, input pixels
+    region_scale: float = 1.0  # ours: 1 maps the box's crop window onto 107 region pixels
 
     def __post_init__(self) -> None:
         if self.mode not in ("mt", "st"):
@@ -83,5 +97,38 @@ class TrackerParams:
             raise ValueError("max_iter must be >= 1")
         if not 0.0 < self.confidence_threshold < 1.0:
             raise ValueError("confidence_threshold must be in (0, 1)")
+        if self.proposals < 0 or (self.proposals and not 1 <= self.proposal_top <= self.proposals):
+            raise ValueError("proposals must be >= 0 and 1 <= proposal_top <= proposals")
         if self.hard_negative_rescore < 1 or self.init_hard_negative_rescore < 1:
             raise ValueError("hard_negative_rescore and init_hard_negative_rescore must be >= 1")
+
+
+def with_overrides(params: TrackerParams, items: list[str] | tuple[str, ...]) -> TrackerParams:
+    """``params`` with ``KEY=VALUE`` overrides (``timr track/eval --set``), typed by the field.
+
+    Raises ValueError naming the known fields for an unknown key or a value of the wrong type.
+    """
+    fields = {f.name: f for f in dataclasses.fields(TrackerParams)}
+    changes: dict[str, object] = {}
+    for item in items:
+        key, sep, text = item.partition("=")
+        key = key.strip().replace("-", "_")
+        if not sep or key not in fields:
+            raise ValueError(
+                f"--set {item!r}: expected KEY=VALUE with KEY one of {', '.join(sorted(fields))}"
+            )
+        current = getattr(params, key)
+        try:
+            if isinstance(current, bool):
+                if text.lower() not in ("true", "false", "1", "0"):
+                    raise ValueError(text)
+                changes[key] = text.lower() in ("true", "1")
+            elif isinstance(current, int):
+                changes[key] = int(text)
+            elif isinstance(current, float):
+                changes[key] = float(text)
+            else:
+                changes[key] = text
+        except ValueError:
+            raise ValueError(f"--set {item!r}: {key} takes a {type(current).__name__}") from None
+    return dataclasses.replace(params, **changes)  # type: ignore[arg-type]

@@ -41,6 +41,44 @@ BOX_CELL_STRIDE = (PATCH_SIZE - 2 * PADDING) / 2
 DENSE_CELLS_PER_CROP = 5  # a 107-px crop spans 5 dense cells; its 3 conv3 cells are 0, 2, 4
 
 
+@dataclass(frozen=True, slots=True)
+class MapGeometry:
+    """Where a backbone's dense map puts its cells, and how search regions are sized for it.
+
+    Cell ``c`` of the finest map is centred on input pixel index ``stride * c + cell_offset``;
+    a region side of ``base_px + step_px * k`` input pixels gives ``base_cells +
+    k * step_px / stride`` cells; a cell needs ``context_px`` input pixels of the region on
+    each side of its centre (VGG-M's valid convolutions: 37, its receptive-field half-width).
+    """
+
+    stride: int
+    cell_offset: float
+    base_px: int
+    base_cells: int
+    step_px: int
+    context_px: float
+
+    def cells(self, input_px: int) -> int:
+        return (input_px - self.base_px) // self.stride + self.base_cells
+
+    def snap(self, input_px: float, max_px: int) -> int:
+        """Round up to ``base_px + k * step_px``, capped at the largest such size <= max_px."""
+        k = max(0, math.ceil((input_px - self.base_px) / self.step_px - 1e-9))
+        k_max = max(0, (max_px - self.base_px) // self.step_px)
+        return self.base_px + self.step_px * min(k, k_max)
+
+
+#: VGG-M conv3 with pool2's stride removed and conv3 dilated (network.Backbone.dense).
+VGG_M_GEOMETRY = MapGeometry(
+    stride=DENSE_STRIDE,
+    cell_offset=CELL_OFFSET,
+    base_px=PATCH_SIZE,
+    base_cells=DENSE_CELLS_PER_CROP,
+    step_px=DENSE_STRIDE,
+    context_px=CELL_OFFSET,
+)
+
+
 def as_rgb(frame: np.ndarray) -> np.ndarray:
     """HxW, HxWx1, HxWx3 or HxWx4 uint8 -> HxWx3 uint8."""
     f = np.asarray(frame)
@@ -107,8 +145,8 @@ class SearchRegion:
     """A resampled window of the frame: frame = origin + input_pixel * frame_per_px.
 
     ``frame_per_px`` is set by the reference box so that its crop window spans exactly
-    ``PATCH_SIZE`` input pixels; ``width``/``height`` are in input pixels and are always
-    ``PATCH_SIZE + DENSE_STRIDE * k`` so the dense map has ``k + 5`` cells per axis.
+    ``PATCH_SIZE`` input pixels; ``width``/``height`` are in input pixels, sized by the
+    backbone's ``geometry`` (VGG-M: ``PATCH_SIZE + DENSE_STRIDE * k``, ``k + 5`` cells per axis).
     """
 
     origin_x: float
@@ -117,11 +155,12 @@ class SearchRegion:
     frame_per_px_y: float
     width: int
     height: int
+    geometry: MapGeometry = VGG_M_GEOMETRY
 
     @property
     def cells(self) -> tuple[int, int]:
-        """(columns, rows) of the dense conv3 map."""
-        return (_cells(self.width), _cells(self.height))
+        """(columns, rows) of the finest dense map."""
+        return (self.geometry.cells(self.width), self.geometry.cells(self.height))
 
     def render(self, frame: np.ndarray) -> np.ndarray:
         """HxWx3 uint8 image of the region (grey outside the frame)."""
@@ -146,8 +185,9 @@ class SearchRegion:
         # Frame position of each crop cell centre, then input pixel index, then cell index.
         fx = (b[:, 0:1] - pad[:, 0:1] / 2) + offsets[None, :] * pad[:, 0:1] / PATCH_SIZE
         fy = (b[:, 1:2] - pad[:, 1:2] / 2) + offsets[None, :] * pad[:, 1:2] / PATCH_SIZE
-        col = ((fx - self.origin_x) / self.frame_per_px_x - 0.5 - CELL_OFFSET) / DENSE_STRIDE
-        row = ((fy - self.origin_y) / self.frame_per_px_y - 0.5 - CELL_OFFSET) / DENSE_STRIDE
+        g = self.geometry
+        col = ((fx - self.origin_x) / self.frame_per_px_x - 0.5 - g.cell_offset) / g.stride
+        row = ((fy - self.origin_y) / self.frame_per_px_y - 0.5 - g.cell_offset) / g.stride
         grid = np.empty((len(b), CROP_CELLS, CROP_CELLS, 2))
         grid[..., 0] = col[:, None, :]
         grid[..., 1] = row[:, :, None]
@@ -164,43 +204,36 @@ class SearchRegion:
         return np.all(inside_x & inside_y, axis=(1, 2))
 
 
-def _cells(input_px: int) -> int:
-    return (input_px - PATCH_SIZE) // DENSE_STRIDE + DENSE_CELLS_PER_CROP
-
-
-def _snap_size(input_px: float, max_px: int) -> int:
-    """Round up to PATCH_SIZE + k * DENSE_STRIDE, capped at the largest such size <= max_px."""
-    k = max(0, math.ceil((input_px - PATCH_SIZE) / DENSE_STRIDE - 1e-9))
-    k_max = max(0, (max_px - PATCH_SIZE) // DENSE_STRIDE)
-    return PATCH_SIZE + DENSE_STRIDE * min(k, k_max)
-
-
 def region_around(
     reference: np.ndarray,
     boxes: np.ndarray | None = None,
     margin_cells: int = 0,
     max_px: int = 427,
     cell_stride: float = CROP_CELL_STRIDE,
+    geometry: MapGeometry = VGG_M_GEOMETRY,
+    scale: float = 1.0,
 ) -> SearchRegion:
     """The smallest region at the reference box's scale whose map covers ``boxes``.
 
     ``margin_cells`` dense cells are added on every side (room for the box to move); the
     region is centred on the covered span, and capped at ``max_px`` input pixels per axis
-    (boxes beyond the cap sample the map's border).
+    (boxes beyond the cap sample the map's border). At ``scale`` 1 the reference box's crop
+    window spans ``PATCH_SIZE`` input pixels; ``scale`` 2 resamples the frame twice as finely.
     """
     ref = np.asarray(reference, dtype=np.float64).reshape(4)
     pad = padded_size(ref)[0]
-    fpp = pad / PATCH_SIZE  # frame pixels per input pixel, (x, y)
+    fpp = pad / (PATCH_SIZE * scale)  # frame pixels per input pixel, (x, y)
     pts = ref.reshape(1, 4) if boxes is None else np.vstack([ref, np.asarray(boxes).reshape(-1, 4)])
     pp = padded_size(pts)
     lo = (pts[:, :2] - pp / 2).min(axis=0)
     hi = (pts[:, :2] + pp / 2).max(axis=0)
     # Cells further out than the crop's own need context beyond the crop window: a cell's
-    # centre must sit CELL_OFFSET pixels inside the region.
-    edge = max(0.0, CELL_OFFSET + 0.5 - (PATCH_SIZE / 2 - cell_stride))
-    span = (hi - lo) / fpp + 2 * (margin_cells * DENSE_STRIDE + edge)  # input pixels
-    width = _snap_size(span[0], max_px)
-    height = _snap_size(span[1], max_px)
+    # centre must sit context_px pixels inside the region.
+    g = geometry
+    edge = max(0.0, g.context_px + 0.5 - scale * (PATCH_SIZE / 2 - cell_stride))
+    span = (hi - lo) / fpp + 2 * (margin_cells * g.stride + edge)  # input pixels
+    width = g.snap(span[0], max_px)
+    height = g.snap(span[1], max_px)
     centre = (lo + hi) / 2
     return SearchRegion(
         origin_x=float(centre[0] - width * fpp[0] / 2),
@@ -209,4 +242,5 @@ def region_around(
         frame_per_px_y=float(fpp[1]),
         width=width,
         height=height,
+        geometry=g,
     )

@@ -99,16 +99,18 @@ class TimrPeer:
         weights: Path | str | None = None,
         seed: int = 0,
         params: TrackerParams | None = None,
+        backbone: str | None = None,
     ) -> None:
         self.mode: Mode = mode
         self.name = f"timr-{mode}"
         self.weights = weights
         self.seed = seed
         self.params = params
+        self.backbone = backbone
         self._tracker: TIMRTracker | None = None
 
     def initialize(self, frame: np.ndarray, box_xywh: np.ndarray) -> None:
-        setup = create_tracker(self.mode, self.weights, self.seed, self.params)
+        setup = create_tracker(self.mode, self.weights, self.seed, self.params, self.backbone)
         self._tracker = setup.tracker
         self._tracker.initialize(frame, Box.from_xywh(*_xywh(box_xywh)))
 
@@ -248,14 +250,15 @@ def make_peer(
     weights: Path | None = None,
     nano_dir: Path | None = None,
     timr_params: TrackerParams | None = None,
+    backbone: str | None = None,
 ) -> SingleObjectTracker:
-    """A fresh peer by name (see :data:`PEERS`); ``weights`` and ``timr_params`` are for
-    TIMR, ``nano_dir`` for ``nano``."""
+    """A fresh peer by name (see :data:`PEERS`); ``weights``, ``timr_params`` and ``backbone``
+    are for TIMR, ``nano_dir`` for ``nano``."""
     peer_spec(name)
     if name == "timr-mt":
-        return TimrPeer("mt", weights, seed, timr_params)
+        return TimrPeer("mt", weights, seed, timr_params, backbone)
     if name == "timr-st":
-        return TimrPeer("st", weights, seed, timr_params)
+        return TimrPeer("st", weights, seed, timr_params, backbone)
     if name == "csrt":
         return OpenCVPeer(name, cv2.TrackerCSRT.create, seed)
     if name == "kcf":

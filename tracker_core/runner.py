@@ -8,6 +8,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
+import torch
 
 from tracker_core import actions as act
 from tracker_core.actions import Mode
@@ -32,16 +33,20 @@ def create_tracker(
     weights: Path | str | None = None,
     seed: int = 0,
     params: TrackerParams | None = None,
+    backbone: str | None = None,
 ) -> TrackerSetup:
-    """A fresh tracker; ``weights=None`` uses the shipped/default model."""
-    net, ckpt = load_network(weights, mode)
+    """A fresh tracker; ``weights=None`` uses the shipped/default model (see models.py)."""
+    net, ckpt = load_network(weights, mode, backbone)
     params = dataclasses.replace(params, mode=mode) if params else TrackerParams(mode=mode)
     return TrackerSetup(
         TIMRTracker(net, params, seed), ckpt, "default" if weights is None else str(weights)
     )
 
 
-def trace_header(setup: TrackerSetup, source: str = "", start_frame: int = 0) -> TraceHeader:
+def trace_header(
+    setup: TrackerSetup, source: str = "", start_frame: int = 0, threads: int | None = None
+) -> TraceHeader:
+    """The run's header; ``threads`` defaults to torch's current thread count."""
     t = setup.tracker
     return TraceHeader(
         mode=t.params.mode,
@@ -56,6 +61,7 @@ def trace_header(setup: TrackerSetup, source: str = "", start_frame: int = 0) ->
         seed=t.seed,
         source=source,
         start_frame=start_frame,
+        threads=torch.get_num_threads() if threads is None else threads,
     )
 
 

@@ -122,6 +122,7 @@ class Timings:
     """Seconds spent per stage of one frame."""
 
     features: float = 0.0  # backbone passes over search regions
+    propose: float = 0.0  # scoring the candidate proposals (not their features)
     refine: float = 0.0  # head passes of the refinement loop
     redetect: float = 0.0
     memory: float = 0.0  # drawing and storing samples
@@ -142,6 +143,9 @@ class FrameTrace:
     redetection: RedetectionTrace | None = None
     update: UpdateTrace | None = None
     timings: Timings = field(default_factory=Timings)
+    # candidates scored before refining (TrackerParams.proposals; None when off): the
+    # refinement started from candidates[chosen], the mean of the best-scoring ones
+    proposals: RedetectionTrace | None = None
 
     @property
     def n_iterations(self) -> int:
@@ -162,6 +166,7 @@ class FrameTrace:
             "redetection": None if self.redetection is None else self.redetection.to_json(),
             "update": None if self.update is None else self.update.to_json(),
             "timings": dataclasses.asdict(self.timings),
+            "proposals": None if self.proposals is None else self.proposals.to_json(),
         }
 
     @classmethod
@@ -178,6 +183,9 @@ class FrameTrace:
             else RedetectionTrace.from_json(d["redetection"]),
             update=None if d["update"] is None else UpdateTrace.from_json(d["update"]),
             timings=Timings(**d["timings"]),
+            proposals=None
+            if d.get("proposals") is None
+            else RedetectionTrace.from_json(d["proposals"]),
         )
 
 
@@ -193,6 +201,9 @@ class TraceHeader:
     seed: int
     source: str = ""
     start_frame: int = 0
+    # torch threads the run used (0: not recorded, older traces): the same seed gives other
+    # boxes on another thread count, so reproducing a run needs both.
+    threads: int = 0
     format: str = TRACE_FORMAT
     version: int = TRACE_VERSION
 

@@ -33,9 +33,10 @@ import torch.nn.functional as F
 
 from tracker_core import actions as act
 from tracker_core import sampling
+from tracker_core.backbones import FeatureMaps
 from tracker_core.boxes import Box, clip_cxcywh
 from tracker_core.memory import FrameSamples, Memories, SampleSet
-from tracker_core.network import TIMRNet, sample_cells, to_input
+from tracker_core.network import TIMRNet
 from tracker_core.params import TrackerParams
 from tracker_core.patches import SearchRegion, as_rgb, region_around
 from tracker_core.trace import (
@@ -54,7 +55,7 @@ class _FrameFeatures:
 
     frame: np.ndarray
     reference: np.ndarray  # sets the scale of every region of this frame
-    regions: list[tuple[SearchRegion, torch.Tensor]]
+    regions: list[tuple[SearchRegion, FeatureMaps]]
     seconds: float = 0.0
 
 
@@ -106,20 +107,28 @@ class TIMRTracker:
 
     # ------------------------------------------------------------------ features
     def _features(self, ff: _FrameFeatures, boxes: np.ndarray) -> torch.Tensor:
-        """(N, 512, 3, 3) conv3 features of cxcywh ``boxes`` on the current frame."""
+        """(N, C, 3, 3) cell features of cxcywh ``boxes`` on the current frame."""
         boxes = np.asarray(boxes, dtype=np.float64).reshape(-1, 4)
         stride = self.params.cell_stride
-        for region, fmap in reversed(ff.regions):
+        for region, fmaps in reversed(ff.regions):
             if region.covers(boxes, tolerance=0.5, cell_stride=stride).all():
-                return sample_cells(fmap, region.cell_grid(boxes, stride))
+                return fmaps.sample(region.cell_grid(boxes, stride))
         p = self.params
-        region = region_around(ff.reference, boxes, p.search_margin_cells, p.max_region_px, stride)
+        backbone = self.net.backbone
+        region = region_around(
+            ff.reference,
+            boxes,
+            p.search_margin_cells,
+            p.max_region_px,
+            stride,
+            backbone.geometry,
+            p.region_scale,
+        )
         t0 = time.perf_counter()
-        with torch.no_grad():
-            fmap = self.net.backbone.dense(to_input(region.render(ff.frame)))
+        fmaps = backbone.dense_maps(region.render(ff.frame))
         ff.seconds += time.perf_counter() - t0
-        ff.regions.append((region, fmap))
-        return sample_cells(fmap, region.cell_grid(boxes, stride))
+        ff.regions.append((region, fmaps))
+        return fmaps.sample(region.cell_grid(boxes, stride))
 
     def _covered(self, ff: _FrameFeatures, boxes: np.ndarray) -> np.ndarray:
         """Which boxes the frame's first region covers (samples are drawn inside it)."""
@@ -212,10 +221,18 @@ class TIMRTracker:
         index = self._frame_index + 1 if index is None else index
         start = self._box.copy()
         ff = _FrameFeatures(img, start, [])
+        proposals = None
+        t0 = time.perf_counter()
+        refine_from = start
+        if p.proposals:
+            proposals = self._propose(ff, start)
+            refine_from = proposals.candidates[proposals.chosen]
+        t_propose = time.perf_counter() - t0 - ff.seconds
+        feat_propose = ff.seconds
         # Lines 5-10: iterate refinements.
         t0 = time.perf_counter()
-        iterations, box, conf = self._refine(ff, start)
-        t_refine = time.perf_counter() - t0 - ff.seconds
+        iterations, box, conf = self._refine(ff, refine_from)
+        t_refine = time.perf_counter() - t0 - (ff.seconds - feat_propose)
         feat_refine = ff.seconds
         # Lines 12-16: accept and remember.
         t0 = time.perf_counter()
@@ -259,8 +276,10 @@ class TIMRTracker:
             failed=failed,
             redetection=redetection,
             update=update,
+            proposals=proposals,
             timings=Timings(
                 features=ff.seconds,
+                propose=t_propose,
                 refine=t_refine,
                 redetect=t_redetect,
                 memory=t_mem,
@@ -329,6 +348,9 @@ class TIMRTracker:
             p.update_negative_scale,
         )
         neg = neg[self._covered(ff, neg)][: p.frame_negatives]
+        if p.frame_positives:
+            pos = sampling.positive_samples(rng, box, p.frame_positives, p.positive_iou)
+            visited = np.vstack([visited, pos[self._covered(ff, pos)]])
         feats = self._features(ff, np.vstack([t_samples[keep], visited, neg]))
         n_t, n_p = int(keep.sum()), len(visited)
         return FrameSamples(
@@ -337,6 +359,25 @@ class TIMRTracker:
             transform_labels=torch.from_numpy(t_labels[keep]),
             positives=feats[n_t : n_t + n_p].half(),
             negatives=feats[n_t + n_p :].half(),
+        )
+
+    def _propose(self, ff: _FrameFeatures, around: np.ndarray) -> RedetectionTrace:
+        """Score gaussian candidates (``around`` first) and start from the top ones' mean."""
+        p = self.params
+        w, h = self._frame_size
+        cand = sampling.gaussian_samples(
+            self._rng, around, p.proposals - 1, p.proposal_trans, p.proposal_scale
+        )
+        cand = clip_cxcywh(np.vstack([around[None], cand]), w, h)
+        _, scores = self._score(self._features(ff, cand))
+        top = scores.topk(p.proposal_top).indices.numpy()
+        mean = clip_cxcywh(cand[top].mean(axis=0, keepdims=True), w, h)
+        _, mean_score = self._score(self._features(ff, mean))
+        return RedetectionTrace(
+            candidates=np.vstack([cand, mean]),
+            scores=np.append(scores.numpy(), mean_score.numpy()).astype(np.float32),
+            chosen=len(cand),
+            search_scale=p.proposal_trans,
         )
 
     def _redetect(self, ff: _FrameFeatures, around: np.ndarray) -> RedetectionTrace:

@@ -11,6 +11,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+from tracker_core.backbones import sample_cells
 from tracker_core.network import (
     CHECKPOINT_FORMAT,
     CHECKPOINT_VERSION,
@@ -23,7 +24,6 @@ from tracker_core.network import (
     local_response_norm,
     max_pool_3x3,
     random_backbone_init,
-    sample_cells,
     save_checkpoint,
     to_input,
 )

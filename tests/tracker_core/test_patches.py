@@ -8,7 +8,8 @@ import pytest
 import torch
 
 from tracker_core import network
-from tracker_core.network import ModelConfig, TIMRNet, sample_cells, to_input
+from tracker_core.backbones import sample_cells
+from tracker_core.network import ModelConfig, TIMRNet, to_input
 from tracker_core.patches import (
     DENSE_STRIDE,
     FILL_VALUE,

@@ -176,3 +176,59 @@ def test_hard_negatives_are_scored_once_per_rescore_period(
 def test_hard_negative_rescore_must_be_positive(field):
     with pytest.raises(ValueError, match="hard_negative_rescore"):
         TrackerParams(**{field: 0})
+
+
+def _run_with(seq, params: TrackerParams, weights=None, backbone=None, seed: int = 0):
+    setup = create_tracker(params.mode, weights, seed, params, backbone)
+    box = Box.from_xywh(*seq.groundtruth[0])
+    return setup, list(track_sequence(setup.tracker, seq.to_sequence(), box))
+
+
+def test_proposals_are_scored_and_the_refinement_starts_from_their_best(easy):
+    short = make_sequence(dataclasses.replace(EASY, n_frames=6))
+    params = dataclasses.replace(FAST, proposals=16, proposal_top=4)
+    _, frames = _run_with(short, params)
+    assert frames[0].proposals is None  # the first frame is given
+    for ft in frames[1:]:
+        prop = ft.proposals
+        assert prop is not None and prop.candidates.shape == (17, 4) and prop.chosen == 16
+        np.testing.assert_array_equal(prop.candidates[0], ft.start_box)  # the last box competes
+        top = np.argsort(-prop.scores[:16])[:4]
+        np.testing.assert_allclose(prop.candidates[16], prop.candidates[top].mean(0), atol=1e-9)
+        np.testing.assert_array_equal(ft.iterations[0].box_in, prop.candidates[16])
+        assert ft.timings.propose > 0.0
+    back = type(frames[1]).from_json(frames[1].to_json())
+    np.testing.assert_array_equal(back.proposals.scores, frames[1].proposals.scores)
+
+
+@pytest.mark.parametrize("backbone", ["vggm", "lite0"])
+def test_same_seed_and_threads_give_identical_boxes(easy, backbone):
+    """Reproducibility as results record it: seed + thread count (+ weights, params)."""
+    import torch
+
+    short = make_sequence(dataclasses.replace(EASY, n_frames=6))
+    params = dataclasses.replace(FAST, proposals=8, init_iterations=8)
+    before = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        runs = [_run_with(short, params, "random", backbone, seed=4) for _ in range(2)]
+    finally:
+        torch.set_num_threads(before)
+    a, b = (np.array([f.box for f in frames]) for _, frames in runs)
+    np.testing.assert_array_equal(a, b)
+    from tracker_core.runner import trace_header
+
+    assert trace_header(runs[0][0], threads=1).threads == 1
+
+
+def test_parameter_overrides_are_typed():
+    from tracker_core.params import with_overrides
+
+    p = with_overrides(TrackerParams(), ["proposals=32", "region-scale=1.5", "max_iter=7"])
+    assert (p.proposals, p.region_scale, p.max_iter) == (32, 1.5, 7)
+    with pytest.raises(ValueError, match="KEY one of"):
+        with_overrides(TrackerParams(), ["no_such=1"])
+    with pytest.raises(ValueError, match="takes a int"):
+        with_overrides(TrackerParams(), ["proposals=lots"])
+    with pytest.raises(ValueError, match="proposal_top"):
+        with_overrides(TrackerParams(), ["proposals=4", "proposal_top=5"])

@@ -231,7 +231,7 @@ def build_timr(spec: ModelSpec) -> BlockModel:
     if spec.image_size != 107 or spec.in_channels != 3:
         raise ValueError("the TIMR backbone takes 3x107x107 patches (use --data patches)")
     net = TIMRNet(ModelConfig())
-    bb = net.backbone
+    bb = net.vgg_backbone
     p = net.config.dropout
     units: list[tuple[str, Unit]] = [
         ("conv1", TIMRConv(net.config, bb.conv1)),

@@ -8,6 +8,7 @@ import shlex
 import sys
 from pathlib import Path
 
+from tracker_core.params import TrackerParams, with_overrides
 from tracker_core.training.config import TrainConfig
 
 
@@ -34,7 +35,16 @@ def add_parser(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None
     tr.add_argument(
         "--backbone",
         default=d.backbone,
-        help="conv1-3 source: 'random', a TIMR checkpoint .pt, or imagenet-vgg-m.mat",
+        help="trunk source: 'random' (VGG-M), 'lite0' / 'lite0-s3' (ImageNet "
+        "EfficientNet-Lite0), a TIMR checkpoint .pt, or imagenet-vgg-m.mat",
+    )
+    tr.add_argument("--region-scale", type=float, default=d.region_scale)
+    tr.add_argument(
+        "--set",
+        action="append",
+        default=[],
+        metavar="KEY=VALUE",
+        help="a tracker parameter for validation tracking (TrackerParams); repeatable",
     )
     tr.add_argument("--visits", type=int, default=d.visits, help="domain visits (2 steps each)")
     tr.add_argument("--validate-every", type=int, default=d.validate_every)
@@ -78,10 +88,20 @@ def cmd_train(args: argparse.Namespace) -> int:
             synthetic_domains=args.synthetic,
             optimiser=args.optimiser,
             lr=args.lr,
+            region_scale=args.region_scale,
+        )
+        tracker_params = with_overrides(
+            TrackerParams(mode=args.mode, region_scale=args.region_scale), args.set
         )
         command = "timr " + shlex.join(sys.argv[1:]) if sys.argv[1:2] == ["train"] else ""
         out = train(
-            config, args.data, args.out, restart=args.restart, command=command, keep=args.keep
+            config,
+            args.data,
+            args.out,
+            restart=args.restart,
+            command=command,
+            keep=args.keep,
+            tracker_params=tracker_params,
         )
     except (ValueError, FileNotFoundError) as exc:
         print(f"error: {exc}", file=sys.stderr)

@@ -18,8 +18,10 @@ class TrainConfig:
     domains: Domains = "md"
     seed: int = 0
     # --- the backbone: "random" (the calibrated random conv1-3 of tracker_core.models), a
-    # TIMR checkpoint (.pt, conv1-fc5 taken from it) or MatConvNet imagenet-vgg-m.mat.
+    # TIMR checkpoint (.pt, conv1-fc5 taken from it), MatConvNet imagenet-vgg-m.mat, or an
+    # ImageNet trunk by name ("lite0", "lite0-s3": tracker_core.backbones; conv4-fc5 random).
     backbone: str = "random"
+    region_scale: float = 1.0  # as TrackerParams.region_scale: the cached maps' scale
     # --- data (sequences come from the data roots; validation ones are held out)
     frames_per_domain: int = 60  # evenly spaced annotated frames cached per sequence
     synthetic_domains: int = 6  # synthetic sequences with textures cut from training frames

@@ -16,9 +16,9 @@ import torch
 
 from tracker_core import sampling
 from tracker_core.actions import Mode
+from tracker_core.backbones import DenseBackbone, FeatureMaps
 from tracker_core.boxes import MIN_SIZE, clip_cxcywh, xywh_to_cxcywh
 from tracker_core.datasets import Sequence
-from tracker_core.network import Backbone, sample_cells, to_input
 from tracker_core.patches import BOX_CELL_STRIDE, SearchRegion, as_rgb, region_around
 from tracker_core.synthetic import SyntheticConfig, make_sequence
 
@@ -30,7 +30,7 @@ class FrameMap:
     index: int
     box: np.ndarray  # (4,) cxcywh ground truth
     region: SearchRegion
-    fmap: torch.Tensor  # (1, 512, rows, cols) fp16
+    fmaps: FeatureMaps  # fp16
 
 
 @dataclass(frozen=True, slots=True)
@@ -40,7 +40,7 @@ class Domain:
 
     @property
     def nbytes(self) -> int:
-        return sum(f.fmap.numel() * f.fmap.element_size() for f in self.frames)
+        return sum(f.fmaps.nbytes for f in self.frames)
 
 
 @dataclass(frozen=True, slots=True)
@@ -72,18 +72,21 @@ def pick_frames(seq: Sequence, n: int) -> np.ndarray:
 @torch.no_grad()
 def build_domain(
     seq: Sequence,
-    backbone: Backbone,
+    backbone: DenseBackbone,
     n_frames: int,
     margin_cells: int,
     cell_stride: float = BOX_CELL_STRIDE,
+    region_scale: float = 1.0,
 ) -> Domain:
     frames = []
     w, h = seq.width, seq.height
     for i in pick_frames(seq, n_frames):
         box = clip_cxcywh(xywh_to_cxcywh(seq.groundtruth[i][None]), w, h)[0]
-        region = region_around(box, None, margin_cells, MAX_REGION_PX, cell_stride)
-        fmap = backbone.dense(to_input(region.render(as_rgb(seq.frame(int(i))))))
-        frames.append(FrameMap(int(i), box, region, fmap.half()))
+        region = region_around(
+            box, None, margin_cells, MAX_REGION_PX, cell_stride, backbone.geometry, region_scale
+        )
+        fmaps = backbone.dense_maps(region.render(as_rgb(seq.frame(int(i)))))
+        frames.append(FrameMap(int(i), box, region, fmaps.half()))
     if not frames:
         raise ValueError(f"{seq.name}: no frame with a usable ground-truth box")
     return Domain(seq.name, tuple(frames))
@@ -122,7 +125,7 @@ def _covered(fm: FrameMap, boxes: np.ndarray, cell_stride: float) -> np.ndarray:
 
 
 def _read(fm: FrameMap, boxes: np.ndarray, cell_stride: float) -> torch.Tensor:
-    return sample_cells(fm.fmap.float(), fm.region.cell_grid(boxes, cell_stride))
+    return fm.fmaps.float().sample(fm.region.cell_grid(boxes, cell_stride))
 
 
 def draw_batch(

@@ -41,6 +41,7 @@ import torch
 import torch.nn.functional as F
 
 from tracker_core import __version__
+from tracker_core.backbones import BACKBONES
 from tracker_core.boxes import Box
 from tracker_core.datasets import Sequence, find_sequences
 from tracker_core.metrics import score_sequence
@@ -118,6 +119,7 @@ def _cache_key(config: TrainConfig, split: Split, roots: list[Path]) -> str:
         "train": sorted(s.name for s in split.train),
         "frames": config.frames_per_domain,
         "margin": config.margin_cells,
+        "region_scale": config.region_scale,
         "synthetic": (config.synthetic_domains, config.synthetic_frames, config.seed),
     }
     return hashlib.sha256(json.dumps(key, sort_keys=True).encode()).hexdigest()[:16]
@@ -148,7 +150,13 @@ def cached_domains(
     domains = []
     for k, seq in enumerate(sequences):
         domains.append(
-            build_domain(seq, net.backbone, config.frames_per_domain, config.margin_cells)
+            build_domain(
+                seq,
+                net.backbone,
+                config.frames_per_domain,
+                config.margin_cells,
+                region_scale=config.region_scale,
+            )
         )
         log.info("cached %s (%d/%d)", seq.name, k + 1, len(sequences))
     cache_dir.mkdir(parents=True, exist_ok=True)
@@ -166,24 +174,36 @@ def initial_shared_state(config: TrainConfig) -> dict[str, torch.Tensor]:
     source = config.backbone
     if source == "random":
         ckpt = random_checkpoint()
+    elif source in BACKBONES:
+        ckpt = random_checkpoint(backbone=source)
     elif source.endswith(".mat"):
         from tracker_core.models import calibration_crops
         from tracker_core.training.matconvnet import load_vgg_m
 
         ckpt = random_checkpoint()  # conv4-fc5 stay the seeded random ones
         net = build_network(ckpt, config.mode)
-        load_vgg_m(net.backbone, source)
+        load_vgg_m(net.vgg_backbone, source)
         # Unit-variance conv outputs, as the random backbone: online lrs then transfer.
-        calibrate_backbone(net.backbone, to_input(calibration_crops()))
+        calibrate_backbone(net.vgg_backbone, to_input(calibration_crops()))
         ckpt = Checkpoint(net.config, net.state_dict(), {"kind": "vgg-m", "path": source})
     else:
         ckpt = load_checkpoint(source)
     return {k: v for k, v in ckpt.state_dict.items() if not k.startswith(_HEAD_PREFIXES)}
 
 
+def backbone_name(config: TrainConfig) -> str:
+    """The trunk the trained network runs on (what its checkpoint's ModelConfig names)."""
+    source = config.backbone
+    if source in BACKBONES:
+        return source
+    if source == "random" or source.endswith(".mat"):
+        return "vggm"
+    return load_checkpoint(source).config.backbone
+
+
 def initial_network(config: TrainConfig, n_heads: int, shared: dict[str, torch.Tensor]) -> TIMRNet:
     """``shared`` conv1-fc5, fresh heads for ``n_heads`` domains, conv1-3 frozen."""
-    net = TIMRNet(ModelConfig(mode=config.mode, n_domains=n_heads))
+    net = TIMRNet(ModelConfig(mode=config.mode, n_domains=n_heads, backbone=backbone_name(config)))
     net.load_state_dict(shared, strict=False)
     net.reset_heads(torch.Generator().manual_seed(config.seed))
     for p in net.backbone.parameters():
@@ -214,7 +234,7 @@ def export_network(
     ref: tuple[float, float],
 ) -> TIMRNet:
     """A one-domain tracking network from ``state``, conv4/fc5 rescaled to ``ref`` RMS."""
-    net = TIMRNet(ModelConfig(mode=config.mode))
+    net = TIMRNet(ModelConfig(mode=config.mode, backbone=backbone_name(config)))
     net.load_state_dict(state, strict=False)
     net.eval()
     with torch.no_grad():

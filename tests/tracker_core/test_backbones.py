@@ -1,0 +1,167 @@
+"""ImageNet EfficientNet-Lite0 trunk, dense-map geometry, backbone choice in checkpoints."""
+
+from __future__ import annotations
+
+import dataclasses
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+import torch.nn.functional as F
+
+from tracker_core.backbones import LITE_GEOMETRY, FeatureMaps, LiteBackbone, sample_cells
+from tracker_core.efficientnet import (
+    BN_EPS,
+    LiteClassifier,
+    LiteTrunk,
+    imagenet_lite0_state,
+    lite0_blocks,
+    normalise,
+)
+from tracker_core.models import load_network, random_checkpoint
+from tracker_core.network import (
+    ModelConfig,
+    TIMRNet,
+    build_network,
+    load_checkpoint,
+    save_checkpoint,
+)
+from tracker_core.patches import region_around
+
+
+@pytest.fixture(scope="module")
+def state() -> dict[str, torch.Tensor]:
+    return imagenet_lite0_state()
+
+
+@pytest.fixture(scope="module")
+def lite() -> LiteBackbone:
+    return LiteBackbone((4, 10))
+
+
+def test_lite0_layout_matches_the_state_dict(state: dict[str, torch.Tensor]) -> None:
+    blocks = lite0_blocks()
+    assert len(blocks) == 16
+    for b in blocks:
+        w = state[f"_blocks.{b.index}._project_conv.weight"]
+        assert w.shape[:2] == (b.out_channels, b.in_channels * b.expand)
+        dw = state[f"_blocks.{b.index}._depthwise_conv.weight"]
+        assert dw.shape[-1] == b.kernel
+    assert [b.stride for b in blocks].count(2) == 4  # stride 32 with the stem
+
+
+def test_folded_batchnorm_equals_conv_then_batchnorm(state: dict[str, torch.Tensor]) -> None:
+    x = torch.randn(2, 3, 48, 64)
+    ref = F.conv2d(x, state["_conv_stem.weight"], stride=2, padding=1)
+    ref = F.batch_norm(
+        ref,
+        state["_bn0.running_mean"],
+        state["_bn0.running_var"],
+        state["_bn0.weight"],
+        state["_bn0.bias"],
+        eps=BN_EPS,
+    )
+    trunk = LiteTrunk(state, (0,))
+    torch.testing.assert_close(trunk.stem(x), ref, rtol=1e-4, atol=1e-4)
+
+
+def test_classifier_output_is_a_peaked_distribution(state: dict[str, torch.Tensor]) -> None:
+    """A smooth natural-like image gives a valid, not uniform, ImageNet posterior."""
+    yy, xx = np.mgrid[0:224, 0:224]
+    img = np.stack([128 + 100 * np.sin(xx / 9.0), 128 + 90 * np.cos(yy / 13.0), 90 + 0 * xx], -1)
+    x = normalise(torch.from_numpy(img).permute(2, 0, 1)[None].float())
+    with torch.no_grad():
+        p = LiteClassifier(state)(x).softmax(-1)[0]
+    assert p.shape == (1000,)
+    assert float(p.max()) > 10 / 1000
+
+
+def test_trunk_taps_strides_and_channels(lite: LiteBackbone) -> None:
+    assert lite.trunk.strides == (8, 16)
+    assert lite.trunk.channels == (40, 112)
+    assert lite.channels == 152
+    assert not list(lite.parameters())  # frozen: nothing for an optimiser to touch
+
+
+@pytest.mark.parametrize(("shift", "tap"), [(8, 0), (16, 1)])
+def test_cell_c_sits_on_pixel_stride_times_c(lite: LiteBackbone, shift: int, tap: int) -> None:
+    """Shifting the image by one cell's stride shifts the map by one cell (interior)."""
+    rng = np.random.default_rng(0)
+    big = rng.integers(0, 256, (160, 224 + 32, 3), dtype=np.uint8)
+    big = np.ascontiguousarray(np.repeat(np.repeat(big[::4, ::4], 4, 0), 4, 1)[:160, : 224 + 32])
+    a = lite.dense_maps(big[:, :224]).maps[tap]
+    b = lite.dense_maps(big[:, shift : 224 + shift]).maps[tap]
+    inner = slice(6, -6)  # cells whose receptive field stays clear of the zero padding
+    torch.testing.assert_close(
+        a[..., inner, 1:][..., inner], b[..., inner, :-1][..., inner], rtol=1e-3, atol=1e-2
+    )
+
+
+def test_feature_maps_sample_each_map_at_its_own_stride() -> None:
+    fine = torch.arange(8 * 8, dtype=torch.float32).view(1, 1, 8, 8)
+    coarse = torch.arange(4 * 4, dtype=torch.float32).view(1, 1, 4, 4) * 100
+    maps = FeatureMaps((fine, coarse), (8, 16), (0.0, 0.0))
+    grid = np.zeros((1, 3, 3, 2))
+    grid[..., 0], grid[..., 1] = 4.0, 2.0  # fine cell (col 4, row 2) = pixel (32, 16)
+    out = maps.sample(grid)
+    assert out.shape == (1, 2, 3, 3)
+    assert float(out[0, 0, 0, 0]) == 2 * 8 + 4
+    assert float(out[0, 1, 0, 0]) == (1 * 4 + 2) * 100  # coarse cell (col 2, row 1)
+    torch.testing.assert_close(maps.half().float().sample(grid), out)
+
+
+def test_sample_cells_matches_the_map_on_integer_cells() -> None:
+    fmap = torch.randn(1, 5, 6, 7)
+    grid = np.zeros((1, 3, 3, 2))
+    grid[..., 0] = [[1, 2, 3]] * 3
+    grid[..., 1] = [[2], [3], [4]]
+    out = sample_cells(fmap, grid)
+    torch.testing.assert_close(out[0], fmap[0, :, 2:5, 1:4])
+
+
+def test_lite_regions_grow_in_aligned_steps() -> None:
+    ref = np.array([200.0, 150.0, 60.0, 80.0])
+    region = region_around(ref, None, 6, 427, geometry=LITE_GEOMETRY)
+    assert region.width % 16 == 0 and region.height % 16 == 0
+    assert region.cells == (region.width // 8, region.height // 8)
+    assert region.covers(ref[None])[0]
+    fine = region_around(ref, None, 6, 2000, geometry=LITE_GEOMETRY, scale=2.0)
+    assert fine.frame_per_px_x == pytest.approx(region.frame_per_px_x / 2)
+
+
+def test_lite_network_checkpoint_names_its_backbone(tmp_path: Path) -> None:
+    net = TIMRNet(ModelConfig(backbone="lite0"))
+    assert net.conv4.in_features == 152 * 9
+    assert not any(k.startswith("backbone.") for k in net.state_dict())  # trunk not stored
+    path = save_checkpoint(tmp_path / "lite.pt", net, half=True)
+    ckpt = load_checkpoint(path)
+    assert ckpt.config.backbone == "lite0"
+    built = build_network(ckpt, "st")
+    assert isinstance(built.backbone, LiteBackbone)
+    feats = torch.rand(2, 152, 3, 3)
+    trans, conf = built.eval()(feats)
+    assert trans.shape == (2, 1, 11) and conf.shape == (2, 2)
+
+
+def test_old_checkpoints_without_a_backbone_load_as_vggm(tmp_path: Path) -> None:
+    net = TIMRNet(ModelConfig())
+    path = save_checkpoint(tmp_path / "old.pt", net)
+    payload = torch.load(path, weights_only=True)
+    del payload["model_config"]["backbone"]
+    torch.save(payload, path)
+    assert load_checkpoint(path).config.backbone == "vggm"
+
+
+def test_unknown_backbone_is_refused() -> None:
+    with pytest.raises(ValueError, match="unknown backbone"):
+        ModelConfig(backbone="resnet")
+
+
+def test_random_weights_take_a_backbone_and_checkpoints_refuse_another(tmp_path: Path) -> None:
+    net, ckpt = load_network("random", "mt", "lite0-s3")
+    assert ckpt.config.backbone == "lite0-s3" and net.conv4.in_features == 40 * 9
+    path = save_checkpoint(tmp_path / "v.pt", TIMRNet(ModelConfig()))
+    with pytest.raises(ValueError, match="uses backbone 'vggm'"):
+        load_network(path, "mt", "lite0")
+    assert dataclasses.asdict(random_checkpoint(backbone="lite0").config)["backbone"] == "lite0"
