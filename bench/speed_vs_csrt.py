@@ -2,14 +2,16 @@
 
     python bench/speed_vs_csrt.py [--root ../shared/data/train] [--sequences A,B]
                                   [--max-frames 80] [--repeats 3] [--mode mt] [--seed 0]
-                                  [--threads N] [--json OUT]
+                                  [--threads N] [--weights FILE|random] [--backbone NAME]
+                                  [--set KEY=VALUE ...] [--json OUT]
 
-Every sequence's frames are decoded once, before any timing, then TIMR (online updates on,
-default TrackerParams) and CSRT track exactly those frames, one after the other, in every
-repetition (the order alternates between repetitions). fps counts ``track`` calls only
-(initialisation excluded), timed the same way for both (wall clock around the call). The
-machine may be shared: absolute fps moves with the load, so each repetition prints the
-load average beside its numbers and the summary gives the median of the paired ratios.
+Every sequence's frames are decoded once, before any timing, then TIMR (online updates on;
+the shipped model and default TrackerParams unless told) and CSRT track exactly those
+frames, one after the other, in every repetition (the order alternates between
+repetitions). fps counts ``track`` calls only (initialisation excluded), timed the same way
+for both (wall clock around the call). The machine may be shared: absolute fps moves with
+the load, so each repetition prints the load average beside its numbers and the summary
+gives the median of the paired ratios.
 
 Without ``--root`` on disk (default ``../shared/data/train``, the tuning sequences) it says
 so and measures the synthetic demo alone.
@@ -31,11 +33,12 @@ import torch
 from app.cli import demo_sequence
 from tracker_core.boxes import Box
 from tracker_core.datasets import Sequence, find_sequences
+from tracker_core.params import TrackerParams, with_overrides
 from tracker_core.peers import make_peer
 from tracker_core.runner import create_tracker
 from tracker_core.trace import FrameTrace
 
-STAGES = ("features", "refine", "redetect", "memory", "update", "total")
+STAGES = ("features", "propose", "refine", "redetect", "memory", "update", "total")
 TUNING = ("Dog1", "Toy", "person11", "Bird2", "Surfer", "boat1")
 
 
@@ -57,9 +60,10 @@ def load_clip(seq: Sequence, max_frames: int) -> Clip:
     return Clip(seq.name, frames, seq.groundtruth[start].astype(np.float64))
 
 
-def run_timr(clip: Clip, mode: str, seed: int) -> tuple[float, list[FrameTrace]]:
+def run_timr(clip: Clip, args: argparse.Namespace) -> tuple[float, list[FrameTrace]]:
     """(seconds in track calls, traces of the tracked frames)."""
-    tracker = create_tracker(mode, None, seed).tracker  # type: ignore[arg-type]
+    params = with_overrides(TrackerParams(mode=args.mode), args.set)
+    tracker = create_tracker(args.mode, args.weights, args.seed, params, args.backbone).tracker
     tracker.initialize(clip.frames[0], Box.from_xywh(*clip.box_xywh))
     traces, seconds = [], 0.0
     for frame in clip.frames[1:]:
@@ -90,6 +94,9 @@ def main() -> int:
     parser.add_argument("--mode", choices=("mt", "st"), default="mt")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--threads", type=int, default=None, help="torch.set_num_threads")
+    parser.add_argument("--weights", default=None, help="checkpoint or 'random' (default: shipped)")
+    parser.add_argument("--backbone", default=None, help="trunk of --weights random")
+    parser.add_argument("--set", action="append", default=[], metavar="KEY=VALUE")
     parser.add_argument("--json", type=Path, default=None)
     args = parser.parse_args()
     if args.threads:
@@ -122,11 +129,11 @@ def main() -> int:
         timr_s, csrt_s, traces = 0.0, 0.0, []
         for clip in clips:
             if rep % 2 == 0:
-                seconds, tr = run_timr(clip, args.mode, args.seed)
+                seconds, tr = run_timr(clip, args)
                 csrt_s += run_csrt(clip)
             else:
                 csrt_s += run_csrt(clip)
-                seconds, tr = run_timr(clip, args.mode, args.seed)
+                seconds, tr = run_timr(clip, args)
             timr_s += seconds
             traces += tr
         split = {s: float(np.mean([getattr(f.timings, s) for f in traces]) * 1000) for s in STAGES}
@@ -164,6 +171,9 @@ def main() -> int:
         payload = {
             "mode": args.mode,
             "seed": args.seed,
+            "weights": args.weights,
+            "backbone": args.backbone,
+            "params": args.set,
             "max_frames": args.max_frames,
             "sequences": [c.name for c in clips],
             "threads": torch.get_num_threads(),

@@ -110,7 +110,7 @@ class EvalConfig:
     vot_skip: int = 5  # re-initialise 5 frames after a failure (VOT2013-2019)
     vot_burnin: int = 10  # frames after a (re)init left out of accuracy
     eao_interval: tuple[int, int] = (100, 356)  # VOT2017/2018
-    timr_params: TrackerParams | None = None  # a TIMR variant (None: the thesis defaults)
+    timr_params: TrackerParams | None = None  # a TIMR variant (None: TrackerParams' defaults)
     backbone: str | None = None  # with weights "random": the trunk (None: VGG-M)
     # torch and OpenCV threads per run (None: cores // jobs). A seed gives other boxes on
     # another thread count (float sums in another order), so it is recorded in every result.
@@ -187,8 +187,11 @@ class WorkUnit:
         if self.tracker.startswith("timr"):
             s["weights"] = self.weights
             s["backbone"] = self.backbone
-            params = self.timr_params
-            s["timr_params"] = None if params is None else dataclasses.asdict(params)
+            # the effective parameters (defaults included), so a change of defaults reruns
+            params = self.timr_params or TrackerParams(
+                mode="st" if self.tracker == "timr-st" else "mt"
+            )
+            s["timr_params"] = dataclasses.asdict(params)
         if self.tracker == "nano":
             s["nano_dir"] = self.nano_dir
         if self.protocol == "vot":
@@ -846,6 +849,8 @@ def _config_entry(
         "weights": str(config.weights) if config.weights else None,
         "nano_dir": str(config.nano_dir) if config.nano_dir else None,
         "timr_params": dataclasses.asdict(config.timr_params) if config.timr_params else None,
+        "backbone": config.backbone,
+        "threads": config.threads_per_run,
         "jobs": config.jobs,
         "ray": config.ray_address,
         "sequences": sorted(data.sequences),
@@ -893,6 +898,7 @@ def format_table(summary: dict[str, Any]) -> str:
                 f"{name:<10} {t['auc']:>7.3f} {t['auc_std']:>6.3f} {t['prec20']:>6.3f} "
                 f"{t['norm_prec20']:>7.3f} {_num(t['fps'], 1):>7} {_num(iters, 2):>6}"
             )
+        lines += ["", *_sequence_table(trackers)]
     vot = summary.get("vot", {})
     if vot:
         if lines:
@@ -904,6 +910,21 @@ def format_table(summary: dict[str, Any]) -> str:
                 f"{v['failure_rate']:>7.2f} {_num(v['eao'], 3):>7}"
             )
     return "\n".join(lines)
+
+
+def _sequence_table(trackers: dict[str, Any]) -> list[str]:
+    """AUC per sequence (rows) and tracker (columns): mean over seeds ± their std."""
+    names = sorted(trackers, key=lambda n: -trackers[n]["auc"])
+    seqs = sorted({s for t in trackers.values() for s in t["sequences"]})
+    width = max([8, *(len(s) for s in seqs)])
+    lines = [f"{'AUC':<{width}} " + " ".join(f"{n:>13}" for n in names)]
+    for seq in seqs:
+        cells = []
+        for n in names:
+            entry = trackers[n]["sequences"].get(seq)
+            cells.append(f"{entry['auc']:>6.3f} ±{entry['auc_std']:.3f}" if entry else f"{'-':>13}")
+        lines.append(f"{seq:<{width}} " + " ".join(cells))
+    return lines
 
 
 def _num(value: float | None, digits: int) -> str:

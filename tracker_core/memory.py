@@ -43,7 +43,8 @@ class FrameSamples:
 
 @dataclass(frozen=True, slots=True)
 class SampleSet:
-    """Memory contents concatenated for an update (features back in float32)."""
+    """Memory contents concatenated for an update (fp16 from the memories, fp32 on the
+    first frame; batches are converted to float32 row by row as they are drawn)."""
 
     transform_features: torch.Tensor
     transform_labels: torch.Tensor
@@ -80,8 +81,10 @@ class Memory:
         frames = list(self._frames)
 
         def cat(xs: list[torch.Tensor], tail: tuple[int, ...]) -> torch.Tensor:
+            # kept in fp16: an update reads a few hundred rows of up to ~30k (the caller
+            # converts those), and a float copy of everything cost more than the update
             xs = [x for x in xs if len(x)]
-            return torch.cat(xs).float() if xs else torch.empty((0, *tail))
+            return torch.cat(xs) if xs else torch.empty((0, *tail), dtype=torch.float16)
 
         labels = [f.transform_labels for f in frames if len(f.transform_labels)]
         return SampleSet(

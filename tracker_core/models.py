@@ -1,14 +1,15 @@
 """Where networks come from: a checkpoint file, the shipped model, or a random backbone.
 
-* The shipped model, ``tracker_core/weights/timr_default.pt`` (fp16, ~9 MB, its model card
-  beside it), is the default whenever it exists: conv4-fc5 offline-trained by
-  ``timr train`` (tracker_core.training) on ``data/train`` only, over the random frozen
-  conv1-conv3 below.
-* ``"random"``: the *random frozen backbone*, seeded Kaiming weights with each conv
-  rescaled to unit-variance output on crops of synthetic frames. NOTES-cpu measured that
-  this, with online adaptation, is a strong baseline on this CPU; it is fully
-  reproducible from the seed alone, and it is the "no offline training" row of every
-  results table.
+* The shipped models, ``tracker_core/weights/timr_default.pt`` (MT) and
+  ``timr_default_st.pt`` (ST; fp16, ~2 MB each, the model card beside them), are the
+  default whenever they exist: conv4-fc5 offline-trained by ``timr train``
+  (tracker_core.training) on ``data/train`` only, over the frozen ImageNet
+  EfficientNet-Lite0 trunk (tracker_core.backbones). Each mode has its own, trained in
+  that mode with the same budget, so MT and ST compare fairly.
+* ``"random"``: no offline training: seeded random conv4-fc5 over the shipped models'
+  trunk (``backbone`` picks another). For VGG-M the trunk itself is random too: seeded
+  Kaiming weights with each conv rescaled to unit-variance output on crops of synthetic
+  frames (NOTES-cpu measured that this, with online adaptation, is a strong baseline).
 * Any other value is a checkpoint path (``tracker_core.network.save_checkpoint``).
 """
 
@@ -34,7 +35,13 @@ from tracker_core.network import (
 from tracker_core.patches import crop_patches
 from tracker_core.synthetic import SyntheticConfig, make_sequence
 
-SHIPPED_WEIGHTS = Path(__file__).parent / "weights" / "timr_default.pt"
+WEIGHTS_DIR = Path(__file__).parent / "weights"
+SHIPPED_WEIGHTS: dict[Mode, Path] = {
+    "mt": WEIGHTS_DIR / "timr_default.pt",
+    "st": WEIGHTS_DIR / "timr_default_st.pt",
+}
+#: The trunk of the shipped models: what ``"random"`` uses unless told otherwise.
+SHIPPED_BACKBONE = "lite0"
 RANDOM_BACKBONE_SEED = 0
 _CALIBRATION_CROPS = 96
 
@@ -74,11 +81,11 @@ def random_checkpoint(seed: int = RANDOM_BACKBONE_SEED, backbone: str = "vggm") 
     )
 
 
-def default_checkpoint() -> Checkpoint:
-    """The shipped model if there is one, else the seeded random backbone."""
-    if SHIPPED_WEIGHTS.exists():
-        return load_checkpoint(SHIPPED_WEIGHTS)
-    return random_checkpoint()
+def default_checkpoint(mode: Mode = "mt") -> Checkpoint:
+    """The shipped model of ``mode`` if there is one, else no offline training."""
+    if SHIPPED_WEIGHTS[mode].exists():
+        return load_checkpoint(SHIPPED_WEIGHTS[mode])
+    return random_checkpoint(backbone=SHIPPED_BACKBONE)
 
 
 RANDOM = "random"  # a `weights` name: the seeded random backbone even when a model ships
@@ -89,15 +96,15 @@ def load_network(
 ) -> tuple[TIMRNet, Checkpoint]:
     """A network ready for online tracking in ``mode``.
 
-    ``weights``: None (the shipped model, else the random backbone), ``"random"`` (no
-    offline training: the baseline rows of docs/results.md), or a checkpoint path.
-    ``backbone`` picks the trunk of ``"random"`` (default VGG-M); a checkpoint names its own,
-    and asking for another one is an error.
+    ``weights``: None (the shipped model of ``mode``), ``"random"`` (no offline training:
+    the baseline rows of docs/results.md), or a checkpoint path. ``backbone`` picks the
+    trunk of ``"random"`` (default: the shipped models'); a checkpoint names its own, and
+    asking for another one is an error.
     """
     if weights is not None and str(weights) == RANDOM:
-        ckpt = random_checkpoint(backbone=backbone or "vggm")
+        ckpt = random_checkpoint(backbone=backbone or SHIPPED_BACKBONE)
     else:
-        ckpt = default_checkpoint() if weights is None else load_checkpoint(weights)
+        ckpt = default_checkpoint(mode) if weights is None else load_checkpoint(weights)
         if backbone is not None and backbone != ckpt.config.backbone:
             raise ValueError(
                 f"the model {weights or 'default'} uses backbone {ckpt.config.backbone!r}, "

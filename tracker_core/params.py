@@ -2,8 +2,10 @@
 
 Defaults are the thesis values (section numbers in the comments) or, where the thesis
 defers to MDNet/ADNet, py-MDNet's public tracking options. Values chosen by us (marked
-"ours") exist because the thesis is silent or because of the CPU budget; variants are made
-with ``dataclasses.replace``.
+"ours") exist because the thesis is silent, because of the CPU budget, or because they
+tracked better on data/train (issue 12: proposals, frame positives, failure updates,
+search margin); ``proposals=0, frame_positives=0`` is the thesis' loop. Variants are made
+with ``dataclasses.replace`` (or ``with_overrides``: ``timr track/eval --set KEY=VALUE``).
 """
 
 from __future__ import annotations
@@ -29,11 +31,12 @@ class TrackerParams:
     candidate_trans_growth: float = 1.1  # py-MDNet: widen the search while failing ...
     candidate_trans_limit: float = 1.5  # ... up to 1.5
     # --- candidate proposals before refining (ours, issue 12; 0 = the thesis: refine from
-    # the last box). The Confidence-Net scores this many gaussian candidates around the last
+    # the last box; 4 held-out data/train sequences, full length, random-head lite0
+    # network, seed 0: AUC 0.501 without, 0.560 with 64, see docs/results.md). The Confidence-Net scores this many gaussian candidates around the last
     # box (the box itself among them) on the frame's shared map, and the refinement starts
     # from the mean of the best ``proposal_top`` (MDNet's estimate). Cheap: the candidates'
     # features are reads of the map, only conv4-fc9 run.
-    proposals: int = 0
+    proposals: int = 64
     proposal_trans: float = 0.6  # as candidate_trans (py-MDNet): std 0.3 x mean(w, h)
     proposal_scale: float = 1.05
     proposal_top: int = 5
@@ -51,7 +54,7 @@ class TrackerParams:
     frame_transform_samples: int = 27  # ours: one grid sample per composite label
     # ours (issue 12): MDNet positives (IoU >= positive_iou) around the accepted box, stored
     # beside the visited boxes (the thesis' only positives, which trail the refinement path)
-    frame_positives: int = 0
+    frame_positives: int = 32
     positive_iou: float = 0.7  # SPEC: positives IoU >= 0.7
     negative_iou: float = 0.3  # SPEC: negatives IoU <= 0.3
     # --- memories and updates (3.5.3, Algorithm 1 lines 20-22)
@@ -63,6 +66,11 @@ class TrackerParams:
     update_negative_trans: float = 2.0  # py-MDNet: per-frame negatives, uniform trans 2 ...
     update_negative_scale: float = 1.3  # ... and scale 1.3
     update_interval: int = 10  # s: long-memory update every 10 frames
+    # ours (issue 12): while the target stays lost, a short-memory update on every failed
+    # frame (Algorithm 1; 1 here) retrains on the same 20 frames again and again until
+    # the Confidence-Net scores everything ~0 and re-detection cannot recover; >1 updates
+    # on the first failed frame of a streak and then once every this many.
+    failure_update_gap: int = 1
     update_iterations: int = 10  # 10 iterations per update
     transform_batch: int = 81  # balanced 81-sample Transformation-Net batches
     confidence_batch: int = 64  # 64-sample Confidence-Net batches ...
@@ -99,6 +107,8 @@ class TrackerParams:
             raise ValueError("confidence_threshold must be in (0, 1)")
         if self.proposals < 0 or (self.proposals and not 1 <= self.proposal_top <= self.proposals):
             raise ValueError("proposals must be >= 0 and 1 <= proposal_top <= proposals")
+        if self.failure_update_gap < 1:
+            raise ValueError("failure_update_gap must be >= 1")
         if self.hard_negative_rescore < 1 or self.init_hard_negative_rescore < 1:
             raise ValueError("hard_negative_rescore and init_hard_negative_rescore must be >= 1")
 

@@ -78,6 +78,7 @@ class TIMRTracker:
         self._frame_size = (0, 0)
         self._frame_index = -1
         self._trans = self.params.candidate_trans
+        self._failure_streak = 0  # consecutive failed frames
         self._memories = Memories(
             self.params.short_memory_frames,
             self.params.long_memory_frames,
@@ -259,10 +260,15 @@ class TIMRTracker:
                 self._trans = p.candidate_trans
         t_redetect = time.perf_counter() - t0 - (ff.seconds - feat_before)
         failed = conf <= p.confidence_threshold
+        if not failed:
+            self._failure_streak = 0
         # Lines 20-22: updates.
         update = None
         if failed:
-            update = self._update("failure")
+            self._failure_streak += 1
+            # the first failure frame of a streak, then one in ``failure_update_gap``
+            if (self._failure_streak - 1) % p.failure_update_gap == 0:
+                update = self._update("failure")
         elif index % p.update_interval == 0:
             update = self._update("periodic")
         self._box = box
@@ -442,13 +448,13 @@ class TIMRTracker:
         for it, (ti, pi, pool) in enumerate(draws if ready else []):
             if it % every == 0:
                 todo = torch.unique(torch.cat([d[2] for d in draws[it : it + every]]))
-                neg_scores[todo] = self._score(data.negatives[todo])[1]
+                neg_scores[todo] = self._score(data.negatives[todo].float())[1]
             hard = pool[neg_scores[pool].topk(min(p.hard_negatives, len(pool))).indices]
             self.net.train()
             n_ti = len(ti)
             batch = torch.cat(
                 [data.transform_features[ti], data.positives[pi], data.negatives[hard]]
-            )
+            ).float()
             trans_logits, conf_logits = self.net(batch)
             labels = data.transform_labels[ti]
             t_loss = F.cross_entropy(

@@ -62,7 +62,9 @@ def test_trace_records_every_iteration_consistently(runs):
     assert len(frames[0].update.transform_losses) == FAST.init_iterations
     for f in frames[1:]:
         assert 1 <= f.n_iterations <= FAST.max_iter
-        np.testing.assert_array_equal(f.iterations[0].box_in, f.start_box)
+        prop = f.proposals  # the refinement starts from the last box or the proposals' pick
+        first = f.start_box if prop is None else prop.candidates[prop.chosen]
+        np.testing.assert_array_equal(f.iterations[0].box_in, first)
         for a, b in zip(f.iterations, f.iterations[1:], strict=False):
             np.testing.assert_array_equal(a.box_out, b.box_in)  # a chain of refinements
         for it in f.iterations:
