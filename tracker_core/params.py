@@ -32,10 +32,11 @@ class TrackerParams:
     candidate_trans_limit: float = 1.5  # ... up to 1.5
     # --- candidate proposals before refining (ours, issue 12; 0 = the thesis: refine from
     # the last box; 4 held-out data/train sequences, full length, random-head lite0
-    # network, seed 0: AUC 0.501 without, 0.560 with 64, see docs/results.md). The Confidence-Net scores this many gaussian candidates around the last
-    # box (the box itself among them) on the frame's shared map, and the refinement starts
-    # from the mean of the best ``proposal_top`` (MDNet's estimate). Cheap: the candidates'
-    # features are reads of the map, only conv4-fc9 run.
+    # network, seed 0: AUC 0.501 without, 0.560 with 64, see docs/results.md). The
+    # Confidence-Net scores this many gaussian candidates around the last box (the box
+    # itself among them) on the frame's shared map, and the refinement starts from the mean
+    # of the best ``proposal_top`` (MDNet's estimate). Cheap: the candidates' features are
+    # reads of the map, only conv4-fc9 run.
     proposals: int = 64
     proposal_trans: float = 0.6  # as candidate_trans (py-MDNet): std 0.3 x mean(w, h)
     proposal_scale: float = 1.05
