@@ -95,7 +95,10 @@ class TrackerParams:
     grad_clip: float = 10.0  # py-MDNet
     # --- shared features (ours: see tracker_core.patches)
     cell_stride: float = BOX_CELL_STRIDE  # conv3 cells on the box edges (patches.py)
-    search_margin_cells: int = 6  # room (x8 input px) for the box to move within a frame
+    # room (x stride input px) for the box to move within a frame, around what the frame's
+    # first boxes (the proposals) span. 3 (ours): data/train tuning set, trained MT model,
+    # 3 seeds: AUC 0.628 +- 0.044 vs 0.623 +- 0.036 with 6, and a ~25 % smaller region pass
+    search_margin_cells: int = 3
     max_region_px: int = 427  # cap of a search region side, input pixels
     region_scale: float = 1.0  # ours: 1 maps the box's crop window onto 107 region pixels
 

@@ -271,11 +271,13 @@ def test_landing_page_and_docs(client):
     assert "/api/runs/{run_id}/events" in paths and "/api/videos" in paths
 
 
-def test_random_weights_run_uses_the_random_backbone(client, video, media):
+def test_random_weights_run_has_no_offline_training(client, video, media):
     body = {"video_id": video["id"], "box": media["box12"], "weights": "random", "max_frames": 2}
     r = client.post("/api/runs", json=body)
     assert r.status_code == 201, r.text
     run = wait_for(client, r.json()["id"], {"done"}, timeout=300.0)
     assert run["weights"] == "random"
     first = json.loads(client.get(f"/api/runs/{run['id']}/trace").text.splitlines()[0])
-    assert first["header"]["model"]["meta"]["kind"] == "random-backbone"
+    model = first["header"]["model"]
+    assert model["meta"]["kind"] == "random-head"  # seeded conv4-fc5 over the shipped trunk
+    assert model["config"]["backbone"] == "lite0"
