@@ -42,7 +42,7 @@ from app.tracks import read_run_trace
 from tracker_core.actions import Mode
 from tracker_core.boxes import Box
 from tracker_core.datasets import Sequence, write_otb_boxes
-from tracker_core.models import RANDOM
+from tracker_core.models import RANDOM_WEIGHTS
 from tracker_core.peers import SingleObjectTracker, make_peer
 from tracker_core.runner import create_tracker, trace_header
 from tracker_core.trace import FrameTrace, Timings, TraceHeader, TraceWriter
@@ -182,8 +182,8 @@ class RunManager:
             run.id, "timr-mt" if run.mode == "mt" else "timr-st", "forward"
         )
         weights: Path | str | None = None  # None: the shipped model
-        if run.weights == RANDOM:
-            weights = RANDOM
+        if run.weights in RANDOM_WEIGHTS:
+            weights = run.weights
         elif run.weights != "default":
             weights = self._data.weights_path(run.weights)
             if weights is None:

@@ -22,6 +22,7 @@ import numpy as np
 import torch
 
 from tracker_core.actions import Mode
+from tracker_core.backbones import BACKBONES
 from tracker_core.network import (
     Checkpoint,
     ModelConfig,
@@ -88,7 +89,20 @@ def default_checkpoint(mode: Mode = "mt") -> Checkpoint:
     return random_checkpoint(backbone=SHIPPED_BACKBONE)
 
 
-RANDOM = "random"  # a `weights` name: the seeded random backbone even when a model ships
+RANDOM = "random"  # a `weights` name: no offline training, even when a model ships
+#: ``"random"`` on the shipped trunk, or ``"random-<backbone>"`` on a named one (the web
+#: app's run option takes these names; the CLI also has ``--backbone``).
+RANDOM_WEIGHTS = (RANDOM, *(f"{RANDOM}-{name}" for name in BACKBONES))
+
+
+def random_backbone(weights: Path | str | None) -> str | None:
+    """The trunk a random-weights name asks for (None: not a random-weights name)."""
+    name = None if weights is None else str(weights)
+    if name == RANDOM:
+        return SHIPPED_BACKBONE
+    if name in RANDOM_WEIGHTS:
+        return name.removeprefix(f"{RANDOM}-")
+    return None
 
 
 def load_network(
@@ -101,8 +115,11 @@ def load_network(
     trunk of ``"random"`` (default: the shipped models'); a checkpoint names its own, and
     asking for another one is an error.
     """
-    if weights is not None and str(weights) == RANDOM:
-        ckpt = random_checkpoint(backbone=backbone or SHIPPED_BACKBONE)
+    named = random_backbone(weights)
+    if named is not None:
+        if backbone is not None and str(weights) != RANDOM and backbone != named:
+            raise ValueError(f"--weights {weights} and --backbone {backbone} disagree")
+        ckpt = random_checkpoint(backbone=backbone or named)
     else:
         ckpt = default_checkpoint(mode) if weights is None else load_checkpoint(weights)
         if backbone is not None and backbone != ckpt.config.backbone:

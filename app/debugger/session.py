@@ -34,7 +34,7 @@ from app.debugger.playback import Player
 from app.debugger.render import WHITE, render, update_curve
 from app.debugger.scene import FrameScene
 from app.errors import ApiError
-from tracker_core.models import RANDOM
+from tracker_core.models import RANDOM_WEIGHTS
 
 log = logging.getLogger(__name__)
 
@@ -154,7 +154,7 @@ class Session:
             labels = {f"{v.name} · {v.id[:6]}": v.id for v in videos}
             self._video_labels = labels
             files = sorted(p.name for p in self.services.data.weights.glob("*") if p.is_file())
-            weights = ["default", RANDOM, *files]  # as POST /api/runs takes them
+            weights = ["default", *RANDOM_WEIGHTS, *files]  # as POST /api/runs takes them
             with self.quiet():
                 self.panel.weights.options = tuple(weights)
                 if labels:

@@ -26,7 +26,7 @@ from app.schemas import AnnotationIn, BoxesOut, RunCreate, RunOut
 from app.storage import ID_PATTERN, new_id
 from app.tracks import otb_text, read_run_trace, traced_boxes
 from app.validation import check_box, check_frame, require_run, require_video
-from tracker_core.models import RANDOM
+from tracker_core.models import RANDOM_WEIGHTS
 
 router = APIRouter(prefix="/api/runs", tags=["runs"])
 
@@ -44,8 +44,8 @@ MAX_QUEUED = 100
 def _weights(services: Services, name: str | None) -> str:
     if name is None or name == "default":
         return "default"
-    if name == RANDOM:  # the random backbone: the no-offline-training baseline
-        return RANDOM
+    if name in RANDOM_WEIGHTS:  # no offline training ("random-vggm": on another trunk)
+        return name
     if services.data.weights_path(name) is None:
         raise ApiError(422, f"unknown weights {name!r}: put checkpoints in DATA/weights")
     return name

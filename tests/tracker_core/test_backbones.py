@@ -165,3 +165,16 @@ def test_random_weights_take_a_backbone_and_checkpoints_refuse_another(tmp_path:
     with pytest.raises(ValueError, match="uses backbone 'vggm'"):
         load_network(path, "mt", "lite0")
     assert dataclasses.asdict(random_checkpoint(backbone="lite0").config)["backbone"] == "lite0"
+
+
+def test_random_weight_names_pick_their_trunk() -> None:
+    from tracker_core.models import RANDOM_WEIGHTS, SHIPPED_BACKBONE, random_backbone
+
+    assert random_backbone("random") == SHIPPED_BACKBONE
+    assert random_backbone("random-vggm") == "vggm"
+    assert random_backbone("model.pt") is None and random_backbone(None) is None
+    assert set(RANDOM_WEIGHTS) == {"random", "random-vggm", "random-lite0", "random-lite0-s3"}
+    _, ckpt = load_network("random-vggm", "st")
+    assert ckpt.config.backbone == "vggm" and ckpt.meta["kind"] == "random-backbone"
+    with pytest.raises(ValueError, match="disagree"):
+        load_network("random-vggm", "mt", "lite0")
