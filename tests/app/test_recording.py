@@ -422,7 +422,11 @@ def test_timr_track_rrd_writes_a_recording(tmp_path, capsys, monkeypatch):
 
     # The real tracker with the app tests' light settings (the thesis ones take ~50 s here).
     monkeypatch.setattr(
-        cli, "create_tracker", lambda mode, weights, seed: create_tracker(mode, weights, seed, FAST)
+        cli,
+        "create_tracker",
+        lambda mode, weights, seed, params, backbone: create_tracker(
+            mode, weights, seed, FAST, backbone
+        ),
     )
     main = cli.main
 

@@ -272,10 +272,15 @@ def test_format_table_lists_trackers_best_first(root: Path, tmp_path: Path) -> N
     )
     result = run_evaluation(config)
     assert result.computed == 6 and result.skipped == 0 and not result.errors
-    rows = evaluation.format_table(result.summary).splitlines()
-    order = [r.split()[0] for r in rows[1:]]
+    table = evaluation.format_table(result.summary)
+    overall, per_sequence = table.split("\n\n")[:2]
+    order = [r.split()[0] for r in overall.splitlines()[1:]]
     aucs = {n: t["auc"] for n, t in result.summary["trackers"].items()}
     assert order == sorted(aucs, key=lambda n: -aucs[n])
+    header, *rows = per_sequence.splitlines()
+    assert header.split()[1:] == order  # the per-sequence table: same order, one row each
+    assert len(rows) == len(result.summary["trackers"][order[0]]["sequences"])
+    assert all("±" in r for r in rows)
 
 
 # --------------------------------------------------------------------------- the runners
