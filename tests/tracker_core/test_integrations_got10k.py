@@ -90,9 +90,11 @@ def _eval_boxes(out: Path, name: str) -> np.ndarray:
 @pytest.mark.usefixtures("one_torch_thread", "offline_otb")
 def test_experiment_otb_matches_timr_eval(otb_root: Path, tmp_path: Path) -> None:
     experiment = ExperimentOTB(
-        str(otb_root), version=2015, result_dir=str(tmp_path / "results"),
+        str(otb_root),
+        version=2015,
+        result_dir=str(tmp_path / "results"),
         report_dir=str(tmp_path / "reports"),
-    )  # fmt: skip
+    )
     assert experiment.dataset.seq_names == sorted(n for n, *_ in OTB_SEQUENCES)
     tracker = TIMR(mode="mt", seed=0, params=FAST)
     experiment.run(tracker)
@@ -102,8 +104,9 @@ def test_experiment_otb_matches_timr_eval(otb_root: Path, tmp_path: Path) -> Non
     summary = _timr_eval(otb_root, tmp_path / "eval")
     ours = summary["trackers"]["timr-mt"]
     for name, width, height, _ in OTB_SEQUENCES:
-        toolkit = np.loadtxt(tmp_path / "results" / "OTB2015" / "timr-mt" / f"{name}.txt",
-                             delimiter=",")  # fmt: skip
+        toolkit = np.loadtxt(
+            tmp_path / "results" / "OTB2015" / "timr-mt" / f"{name}.txt", delimiter=","
+        )
         assert toolkit.shape == (N_FRAMES, 4)
         # the toolkit writes 3 decimals; the boxes move, so this is not the first box again
         np.testing.assert_allclose(toolkit, _eval_boxes(tmp_path / "eval", name), atol=6e-4)
@@ -142,9 +145,11 @@ def test_experiment_got10k_with_zero_based_boxes_matches_timr_eval(tmp_path: Pat
     root = tmp_path / "GOT-10k"
     names = _got10k_val(root)
     experiment = ExperimentGOT10k(
-        str(root), subset="val", result_dir=str(tmp_path / "results"),
+        str(root),
+        subset="val",
+        result_dir=str(tmp_path / "results"),
         report_dir=str(tmp_path / "reports"),
-    )  # fmt: skip
+    )
     tracker = TIMR(mode="mt", seed=0, params=FAST, one_based=False)
     experiment.run(tracker)
     report = experiment.report([tracker.name])["timr-mt"]["overall"]

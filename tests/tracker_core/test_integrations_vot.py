@@ -53,10 +53,18 @@ def vot_sequence(tmp_path_factory: pytest.TempPathFactory) -> Path:
     folder = tmp_path_factory.mktemp("vot") / "square"
     clip = make_sequence(
         SyntheticConfig(
-            n_frames=N_FRAMES, seed=5, width=640, height=480, target_size=(70.0, 90.0),
-            speed=3.0, camera_pan=0.0, occlusion=False, blur=False, illumination=False,
+            n_frames=N_FRAMES,
+            seed=5,
+            width=640,
+            height=480,
+            target_size=(70.0, 90.0),
+            speed=3.0,
+            camera_pan=0.0,
+            occlusion=False,
+            blur=False,
+            illumination=False,
         )
-    )  # fmt: skip
+    )
     (folder / "color").mkdir(parents=True)
     for i, frame in enumerate(clip.frames):
         cv2.imwrite(str(folder / "color" / f"{i + 1:08d}.jpg"), frame[:, :, ::-1])
