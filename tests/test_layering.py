@@ -79,6 +79,12 @@ def tree_copy(tmp_path: Path) -> Path:
             "the debugger (viser) adapter doesn't import the recording",
             "app.debugger.geometry -> app.recording.runs",
         ),
+        (
+            "app/debugger/model.py",
+            "import app.debugger.session",
+            "no import cycles between the app.debugger modules",
+            ".model -> .session",
+        ),
     ],
 )
 def test_a_deliberately_broken_import_fails_the_check(

@@ -31,7 +31,7 @@ from trax.region import Polygon, Rectangle  # noqa: E402
 from tests.clips import FAST  # noqa: E402
 from tracker_core.boxes import Box  # noqa: E402
 from tracker_core.datasets import load_sequences, read_image  # noqa: E402
-from tracker_core.integrations.vot import parse_param, region_to_xywh  # noqa: E402
+from tracker_core.integrations.vot import main, region_to_xywh  # noqa: E402
 from tracker_core.runner import create_tracker  # noqa: E402
 from tracker_core.synthetic import SyntheticConfig, make_sequence  # noqa: E402
 
@@ -43,7 +43,7 @@ FAST_ARGS = [
     a
     for f in dataclasses.fields(FAST)
     if f.name != "mode"
-    for a in ("--param", f"{f.name}={getattr(FAST, f.name)}")
+    for a in ("--set", f"{f.name}={getattr(FAST, f.name)}")
 ]
 
 
@@ -243,10 +243,7 @@ def test_region_conversion_and_params() -> None:
     np.testing.assert_allclose(
         region_to_xywh(Rectangle.create(1.5, 2.5, 30.25, 40.0)), [1.5, 2.5, 30.25, 40.0]
     )
-    assert parse_param("max_iter=7") == ("max_iter", 7)
-    assert parse_param("sigma=0.05") == ("sigma", 0.05)
-    import argparse
-
-    for bad in ("nonsense=1", "max_iter", "max_iter=seven", "mode=st"):
-        with pytest.raises(argparse.ArgumentTypeError):
-            parse_param(bad)
+    for bad in (["--set", "nonsense=1"], ["--set", "max_iter=seven"], ["--threads", "0"]):
+        with pytest.raises(SystemExit) as exc:
+            main(bad)  # refused before any TraX session starts
+        assert exc.value.code == 2

@@ -15,8 +15,10 @@ GOT-10k (0-based). They are converted to TIMR's 0-based pixels on the way in and
 the way out, exactly as ``timr eval`` reads the same files, so both give the same boxes
 (``tests/tracker_core/test_integrations_got10k.py`` checks it).
 
-``weights`` (a checkpoint, ``"random"``, or ``None`` for the shipped model) and ``seed`` go
-to :func:`tracker_core.runner.create_tracker`; every ``init`` starts a fresh tracker from
+``weights`` (a checkpoint, ``"random"``, or ``None`` for the shipped model), ``seed``,
+``params`` (a :class:`~tracker_core.params.TrackerParams` variant) and ``backbone`` (the
+trunk under ``weights="random"``, as ``timr track --backbone``) go to
+:func:`tracker_core.runner.create_tracker`; every ``init`` starts a fresh tracker from
 that seed, so a run is reproducible and ``is_deterministic`` is true (the GOT-10k
 experiment then runs each sequence once instead of three times). For the spread over
 seeds, run several seeds under different ``name``\\ s.
@@ -62,6 +64,7 @@ class TIMR(Tracker):  # got10k ships no types: Tracker is Any here
         *,
         one_based: bool = True,
         params: TrackerParams | None = None,
+        backbone: str | None = None,
         name: str | None = None,
     ) -> None:
         if mode not in ("mt", "st"):
@@ -71,6 +74,7 @@ class TIMR(Tracker):  # got10k ships no types: Tracker is Any here
         self.weights = weights
         self.seed = seed
         self.params = params
+        self.backbone = backbone
         self.one_based = one_based
         self._tracker: TIMRTracker | None = None
         self.weights_used: str | None = None  # what create_tracker loaded ("default", a path)
@@ -79,7 +83,7 @@ class TIMR(Tracker):  # got10k ships no types: Tracker is Any here
         xywh = shift_box(box, -1 if self.one_based else 0)
         if not np.isfinite(xywh).all() or xywh[2] <= 0 or xywh[3] <= 0:
             raise ValueError(f"initial box needs finite values and a positive size, got {box}")
-        setup = create_tracker(self.mode, self.weights, self.seed, self.params)
+        setup = create_tracker(self.mode, self.weights, self.seed, self.params, self.backbone)
         self._tracker = setup.tracker
         self.weights_used = setup.weights
         self._tracker.initialize(as_rgb_array(image), Box.from_xywh(*xywh))

@@ -1,7 +1,7 @@
 """TIMR as a VOT toolkit tracker: a TraX server (``pip install vot-trax``).
 
     python -m tracker_core.integrations.vot [--mode mt|st] [--weights FILE|random]
-                                            [--seed S] [--param NAME=VALUE ...]
+        [--seed S] [--backbone NAME] [--set KEY=VALUE ...] [--threads N]
 
 The VOT toolkit (``vot evaluate``) starts this process and talks TraX to it over its
 standard input and output (or the socket in ``$TRAX_SOCKET``). The ``trackers.ini``
@@ -19,8 +19,9 @@ first and each re-initialisation after a failure, starts a fresh tracker from th
 seed and weights (:func:`tracker_core.runner.create_tracker`, as ``timr eval --protocol
 vot`` does), so a run is reproducible. Each reply is a rectangle with the tracker's
 ``confidence`` and refinement ``iterations`` as properties; the session's metadata names
-the mode, seed and weights. ``--param`` sets :class:`~tracker_core.params.TrackerParams`
-fields (a variant; default: the thesis values).
+the mode, seed, weights and backbone. ``--backbone`` and ``--set`` (a
+:class:`~tracker_core.params.TrackerParams` field; default: the thesis values) are those of
+``timr track``/``eval``.
 
 Standard output is the protocol channel: everything Python would print goes to standard
 error instead.
@@ -29,21 +30,22 @@ error instead.
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import sys
 from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
 import numpy as np
+import torch
 from trax import TraxStatus
 from trax.image import Image as TraxImage
 from trax.region import Rectangle, Region
 from trax.server import Server
 
+from tracker_core.backbones import BACKBONES
 from tracker_core.boxes import Box
 from tracker_core.datasets import SequenceError, read_image
-from tracker_core.params import TrackerParams
+from tracker_core.params import TrackerParams, with_overrides
 from tracker_core.runner import create_tracker
 from tracker_core.tracker import TIMRTracker
 
@@ -89,27 +91,6 @@ def read_frame(images: dict[str, Any]) -> np.ndarray:
     raise VOTError(f"image type {image.type()!r} not supported: send paths or memory images")
 
 
-def parse_param(text: str) -> tuple[str, Any]:
-    """``NAME=VALUE`` for a :class:`TrackerParams` field, VALUE cast to the field's type."""
-    name, sep, value = text.partition("=")
-    defaults: dict[str, Any] = {
-        f.name: f.default for f in dataclasses.fields(TrackerParams) if f.name != "mode"
-    }
-    if not sep or name not in defaults:
-        raise argparse.ArgumentTypeError(
-            f"--param wants NAME=VALUE with NAME one of: {', '.join(sorted(defaults))}"
-        )
-    kind = type(defaults[name])
-    if kind is bool and value.lower() in ("true", "false", "1", "0"):
-        return name, value.lower() in ("true", "1")
-    try:
-        return name, kind(value)
-    except ValueError:
-        raise argparse.ArgumentTypeError(
-            f"--param {name}: {value!r} is not a {kind.__name__}"
-        ) from None
-
-
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="python -m tracker_core.integrations.vot",
@@ -123,30 +104,40 @@ def build_parser() -> argparse.ArgumentParser:
     )
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument(
-        "--param",
-        type=parse_param,
+        "--backbone",
+        choices=tuple(BACKBONES),
+        default=None,
+        help="trunk under --weights random (default vggm); a checkpoint names its own",
+    )
+    parser.add_argument(
+        "--set",
         action="append",
         default=[],
-        metavar="NAME=VALUE",
-        help="a TrackerParams field (repeatable), e.g. --param max_iter=10",
+        metavar="KEY=VALUE",
+        help="override a tracker parameter (tracker_core.params.TrackerParams); repeatable",
     )
+    parser.add_argument("--threads", type=int, default=None, help="torch threads")
     return parser
 
 
 class Session:
     """The tracker side of one TraX session: (re)initialise, track, reply."""
 
-    def __init__(self, mode: str, weights: str | None, seed: int, params: TrackerParams) -> None:
-        self.mode = mode
+    def __init__(
+        self, weights: str | None, seed: int, params: TrackerParams, backbone: str | None
+    ) -> None:
         self.weights = weights
         self.seed = seed
         self.params = params
+        self.backbone = backbone
         self.tracker: TIMRTracker | None = None
         self.initializations = 0
 
     def initialize(self, frame: np.ndarray, region: Any) -> tuple[np.ndarray, dict[str, str]]:
         box = region_to_xywh(region)
-        setup = create_tracker(self.params.mode, self.weights, self.seed, self.params)
+        setup = create_tracker(
+            self.params.mode, self.weights, self.seed, self.params, self.backbone
+        )
         self.tracker = setup.tracker
         ft = self.tracker.initialize(frame, Box.from_xywh(*box))
         self.initializations += 1
@@ -168,13 +159,13 @@ def _single_object(objects: list[Any] | None) -> Any:
     return objects[0][0]
 
 
-def serve(options: argparse.Namespace) -> int:
-    params = TrackerParams(mode=options.mode, **dict(options.param))
-    session = Session(options.mode, options.weights, options.seed, params)
+def serve(options: argparse.Namespace, params: TrackerParams) -> int:
+    session = Session(options.weights, options.seed, params, options.backbone)
     metadata = {
         "mode": options.mode,
         "seed": str(options.seed),
         "weights": options.weights or "default",
+        "backbone": options.backbone or "",
     }
     with Server(
         [Region.RECTANGLE, Region.POLYGON],
@@ -198,11 +189,20 @@ def serve(options: argparse.Namespace) -> int:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    options = build_parser().parse_args(argv)
+    parser = build_parser()
+    options = parser.parse_args(argv)
+    try:
+        params = with_overrides(TrackerParams(mode=options.mode), options.set)
+    except ValueError as exc:
+        parser.error(str(exc))
+    if options.threads is not None:
+        if options.threads < 1:
+            parser.error("--threads must be at least 1")
+        torch.set_num_threads(options.threads)
     protocol_out = sys.stdout
     sys.stdout = sys.stderr  # a stray print must not land in the protocol channel
     try:
-        return serve(options)
+        return serve(options, params)
     finally:
         sys.stdout = protocol_out
 
