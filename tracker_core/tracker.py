@@ -7,8 +7,14 @@ logs to a viewer, or writes files.
 
 Choices where Algorithm 1 is silent (all in :class:`~tracker_core.params.TrackerParams`):
 
-* Features of every box of a frame are bilinear samples of one dense conv3 map of a search
-  region (tracker_core.patches), computed once per frame and again only if a box leaves it.
+* Features of every box of a frame are bilinear samples of the dense maps of one search
+  region (tracker_core.patches, tracker_core.backbones), computed once per frame and again
+  only if a box leaves it.
+* Proposals (``TrackerParams.proposals``, ours): before refining, the Confidence-Net scores
+  gaussian candidates around the last box on those maps, and the refinement starts from the
+  mean of the best ones (MDNet's estimate); the trace keeps them (``FrameTrace.proposals``).
+  They are ranked by probability: where many saturate at 1.0 the order among them is
+  arbitrary (MDNet ranks by the raw logit; not changed here, see docs/results.md).
 * The Confidence-Net score of every visited box comes from the same forward pass as its
   refinement probabilities, so "every visited box with q > 0.5" needs no extra work.
 * The loop also stops when a step returns to a box visited on this frame (within a quarter
