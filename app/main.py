@@ -22,14 +22,15 @@ from fastapi.staticfiles import StaticFiles
 
 from app import __version__
 from app.db import Store, VideoRecord
+from app.debugger import proxy as debugger_proxy
 from app.debugger.model import save_groundtruth
 from app.deps import Services
 from app.errors import install_handlers
 from app.events import EventHub
 from app.jobs import RunManager
 from app.media import FrameServer, open_video_checked
-from app.routers import annotation, health, recording, runs, videos
-from app.security import GuardMiddleware
+from app.routers import annotation, health, login, recording, runs, videos
+from app.security import GuardMiddleware, SessionSigner, load_secret
 from app.settings import Settings, get_settings
 from app.storage import DataDir, new_id
 from tracker_core.synthetic import SyntheticConfig, make_sequence, write_video
@@ -149,7 +150,14 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     # Routes read settings through Depends(get_settings): bind this app's own.
     app.dependency_overrides[get_settings] = lambda: settings
     install_handlers(app)
-    app.add_middleware(GuardMiddleware, settings=settings)
+    signer = None
+    if settings.token is not None:
+        secret = load_secret(data.root / "session.key")
+        signer = SessionSigner(settings.token, secret, int(settings.session_hours * 3600))
+    app.state.signer = signer
+    app.add_middleware(GuardMiddleware, settings=settings, signer=signer)
+    app.include_router(login.router)  # token mode: the login page and the session cookie
+    app.include_router(debugger_proxy.router)  # /debugger/: viser on this origin
     app.include_router(health.router)
     app.include_router(videos.router)
     app.include_router(runs.router)
@@ -168,6 +176,16 @@ def _mount_static(app: FastAPI, settings: Settings) -> None:
         if not index.is_file():
             return JSONResponse({"detail": "the landing page is not installed"}, 404)
         return FileResponse(index, media_type="text/html")
+
+    favicon = static / "favicon.svg"
+
+    @app.get("/favicon.svg", include_in_schema=False, response_model=None)
+    @app.get("/favicon.ico", include_in_schema=False, response_model=None)
+    def icon() -> Response:  # browsers ask for /favicon.ico on every page without a link
+        if not favicon.is_file():
+            return Response(status_code=404)
+        cache = {"Cache-Control": "public, max-age=86400"}
+        return FileResponse(favicon, media_type="image/svg+xml", headers=cache)
 
     if static.is_dir():
         app.mount("/static", StaticFiles(directory=static), name="static")

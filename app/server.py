@@ -24,6 +24,9 @@ from pathlib import Path
 from app.settings import MB, Settings, auto_torch_threads, default_data_dir, is_loopback
 
 log = logging.getLogger("timr.serve")
+#: uvicorn's WebSocket settings for the proxied debugger: viser's message limit, and no
+#: per-message deflate (it costs CPU on every frame and viser turns it off itself).
+WS_OPTIONS = {"ws_max_size": 50 * MB, "ws_per_message_deflate": False}
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -107,6 +110,7 @@ def run(args: argparse.Namespace) -> int:
         port=settings.port,
         log_level=args.log_level,
         timeout_graceful_shutdown=int(settings.shutdown_grace_seconds) + 5,
+        **WS_OPTIONS,
     )
     shown = f"[{settings.host}]" if ":" in settings.host else settings.host
     log.info("TIMR Studio on http://%s:%d/ (data: %s)", shown, settings.port, settings.data_dir)

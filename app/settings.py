@@ -97,6 +97,7 @@ class Settings:
     static_dir: Path = field(default_factory=default_static_dir)
     allowed_hosts: tuple[str, ...] = LOOPBACK_NAMES
     viser_port: int = field(default_factory=default_viser_port)  # the debugger; 0: off
+    session_hours: float = 12.0  # token mode: how long a login (the session cookie) lasts
 
     def __post_init__(self) -> None:
         if self.concurrency < 1:
@@ -105,6 +106,8 @@ class Settings:
             raise ValueError("max_upload_bytes must be >= 1")
         if self.token is not None and len(self.token) < 8:
             raise ValueError("the API token must be at least 8 characters")
+        if not 0 < self.session_hours <= 24 * 366:
+            raise ValueError("session_hours must be in (0, 8784]")
 
     @property
     def public(self) -> bool:
@@ -126,6 +129,8 @@ class Settings:
             kw["max_upload_bytes"] = int(float(v) * MB)
         if v := env.get("TIMR_CONCURRENCY"):
             kw["concurrency"] = int(v)
+        if v := env.get("TIMR_SESSION_HOURS"):
+            kw["session_hours"] = float(v)
         return cls(**kw)  # type: ignore[arg-type]
 
 

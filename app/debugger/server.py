@@ -6,13 +6,13 @@ data dir. Actions that the API also offers (start a run, correct) call the very 
 the routers call, hopped onto the backend's event loop with
 ``asyncio.run_coroutine_threadsafe`` (they open event logs that live there).
 
-**Binding and the token.** viser has no authentication of its own: whoever reaches its port
-can start runs and see every video. So it binds like the backend only while the backend is
-on loopback; with a token (the backend on a public address) it binds 127.0.0.1 anyway and
-``/api/health`` reports that loopback URL: reach it on the server itself or through an SSH
-tunnel (``ssh -L 8080:127.0.0.1:8080 host``). Left open: viser does not check the
-WebSocket's ``Origin``, so a page in the same browser could talk to a loopback debugger
-(the same exposure as any local viser or Jupyter without a token).
+**Binding.** viser has no authentication of its own, so it always binds 127.0.0.1, and
+browsers reach it through the backend, on the backend's origin, at ``/debugger/``
+(:mod:`app.debugger.proxy`): behind the same token or login cookie as the API, with an
+Origin check on the WebSocket. ``/api/health`` reports that URL. The loopback port itself
+(``$TIMR_VISER_PORT``, default 8080) stays reachable on the machine without a login, as any
+local viser: left open (processes and users of the same machine; a page in a browser on the
+same machine that guesses the port).
 """
 
 from __future__ import annotations
@@ -29,11 +29,11 @@ import viser
 
 from app.debugger.session import Session
 from app.deps import Services
-from app.settings import is_loopback
 
 log = logging.getLogger(__name__)
 
 T = TypeVar("T")
+PROXY_PATH = "/debugger/"  # where browsers open it (app.debugger.proxy)
 TICK_SECONDS = 0.4  # live following: how often each tab polls its run's trace
 
 
@@ -46,8 +46,8 @@ class Debugger:
         self.services = services
         self.loop = loop
         settings = services.settings
-        self.host = settings.host if is_loopback(settings.host) else "127.0.0.1"
-        self.backend_url = f"http://{_url_host(settings.host)}:{settings.port}"
+        self.host = "127.0.0.1"  # never public: browsers come through app.debugger.proxy
+        self.backend_url = ""  # links in the panel are same-origin paths ("/api/...")
         self.sessions: dict[int, Session] = {}
         self._sessions_lock = threading.Lock()
         self.stopping = threading.Event()
@@ -57,7 +57,7 @@ class Debugger:
                 host=self.host, port=settings.viser_port, label="TIMR debugger", verbose=False
             )
         self.port = self.server.get_port()
-        self.url = f"http://{_url_host(self.host)}:{self.port}/"
+        self.url = f"http://{_url_host(self.host)}:{self.port}/"  # direct, loopback only
         self.server.on_client_connect(self._connect)
         self.server.on_client_disconnect(self._disconnect)
         self._ticker = threading.Thread(target=self._tick, name="timr-debugger", daemon=True)
@@ -107,7 +107,8 @@ class Debugger:
 
 
 def start_debugger(services: Services, loop: asyncio.AbstractEventLoop) -> Debugger | None:
-    """Start the debugger unless ``settings.viser_port`` is 0; fills ``services.viser_url``."""
+    """Start the debugger unless ``settings.viser_port`` is 0; sets ``services.viser_url``
+    to the proxied path."""
     if services.settings.viser_port == 0:
         return None
     try:
@@ -115,5 +116,5 @@ def start_debugger(services: Services, loop: asyncio.AbstractEventLoop) -> Debug
     except Exception:  # the API works without it: say so and go on
         log.exception("the viser debugger did not start")
         return None
-    services.viser_url = debugger.url
+    services.viser_url = PROXY_PATH
     return debugger

@@ -39,6 +39,10 @@ async function api(method, path, body) {
     opts.body = JSON.stringify(body);
   }
   const res = await fetch(path, opts);
+  if (res.status === 401) { // token mode, session expired or logged out: log in again
+    window.location.assign(`/login?next=${encodeURIComponent(window.location.pathname)}`);
+    throw new Error("not logged in");
+  }
   if (res.status === 204) return null;
   const data = await res.json().catch(() => ({ detail: res.statusText }));
   if (!res.ok) throw new Error(data.detail || `${res.status} ${res.statusText}`);
@@ -387,11 +391,13 @@ async function init() {
   try {
     const h = await api("GET", "/api/health");
     $("health").textContent = `v${h.version}`;
-    if (h.viser_url) { // the viser debugger, on its own port
+    if (h.viser_url) { // the viser debugger, proxied on this origin (/debugger/)
       $("debugger-link").href = h.viser_url;
       $("debugger-link").hidden = false;
       $("debugger-sep").hidden = false;
     }
+    const session = await api("GET", "/api/session");
+    $("logout-form").hidden = !session.cookie; // token mode, logged in with the cookie
   } catch (err) { $("health").textContent = err.message; }
   await refreshVideos();
   await refreshRuns();

@@ -138,10 +138,18 @@ def frame_array(n: int) -> np.ndarray:
 
 
 @contextmanager
-def serve(settings: Settings) -> Iterator[str]:
-    """A real uvicorn server on a free loopback port (a thread); -> its base URL."""
+def serve(settings: Settings, app: Any = None) -> Iterator[str]:
+    """A real uvicorn server on a free loopback port (a thread) for ``app`` (default: a
+    new one over ``settings``); -> its base URL."""
+    from app.server import WS_OPTIONS
+
     config = uvicorn.Config(
-        create_app(settings), host="127.0.0.1", port=0, log_level="warning", lifespan="on"
+        app if app is not None else create_app(settings),
+        host="127.0.0.1",
+        port=0,
+        log_level="warning",
+        lifespan="on",
+        **WS_OPTIONS,  # type: ignore[arg-type]
     )
     server = uvicorn.Server(config)
     thread = threading.Thread(target=server.run, daemon=True)

@@ -262,11 +262,14 @@ def test_debugger_starts_and_stops_with_the_app(tmp_path, free_port):
     with running_app(tmp_path, viser_port=free_port) as client:
         url = client.get("/api/health").json()["viser_url"]
         debugger = client.app.state.debugger
-        assert url == f"http://127.0.0.1:{debugger.port}/"
+        assert url == "http://testserver/debugger/"  # on the backend's origin, proxied
+        page = client.get("/debugger/")
+        assert page.status_code == 200 and b"<html" in page.content.lower()
         import urllib.request
 
-        with urllib.request.urlopen(url, timeout=10) as resp:  # viser's own page
-            assert resp.status == 200 and b"<html" in resp.read().lower()
+        direct = f"http://127.0.0.1:{debugger.port}/"  # viser itself, loopback only
+        with urllib.request.urlopen(direct, timeout=10) as resp:
+            assert resp.status == 200 and resp.read() == page.content
     assert client.app.state.debugger is None
 
 
@@ -275,8 +278,10 @@ def test_debugger_binds_loopback_when_the_backend_is_public(tmp_path, free_port)
     with running_app(tmp_path, **settings) as client:
         headers = {"Authorization": "Bearer a-long-test-token"}
         url = client.get("/api/health", headers=headers).json()["viser_url"]
-        assert url.startswith("http://127.0.0.1:")
+        assert url == "http://testserver/debugger/"
         assert client.app.state.debugger.host == "127.0.0.1"
+        assert client.get("/debugger/").status_code == 401  # behind the same gate
+        assert client.get("/debugger/", headers=headers).status_code == 200
 
 
 @pytest.fixture
