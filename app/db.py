@@ -18,6 +18,9 @@ from pathlib import Path
 from typing import Any, Literal
 
 RunStatus = Literal["queued", "running", "done", "failed", "cancelled", "interrupted"]
+#: A video is ``processing`` from the moment its bytes are on disk until decoded and
+#: indexed (then ``ready``), or ``failed`` (with the reason in ``error``).
+VideoState = Literal["processing", "ready", "failed"]
 ACTIVE: tuple[RunStatus, ...] = ("queued", "running")
 #: What a run that stopped early can be resumed from.
 RESUMABLE: tuple[RunStatus, ...] = ("interrupted", "cancelled")
@@ -37,7 +40,9 @@ CREATE TABLE IF NOT EXISTS videos (
     rotation INTEGER NOT NULL DEFAULT 0,
     size_bytes INTEGER NOT NULL,
     init_box TEXT,
-    created_at REAL NOT NULL
+    created_at REAL NOT NULL,
+    state TEXT NOT NULL DEFAULT 'ready' CHECK (state IN ('processing', 'ready', 'failed')),
+    error TEXT
 );
 CREATE TABLE IF NOT EXISTS runs (
     id TEXT PRIMARY KEY,
@@ -84,6 +89,8 @@ class VideoRecord:
     size_bytes: int
     init_box: tuple[float, float, float, float] | None  # a suggested first box (the demo's)
     created_at: float
+    state: VideoState = "ready"  # frames, width, height are 0 until ready
+    error: str | None = None  # why processing failed
 
 
 @dataclass(frozen=True, slots=True)
@@ -145,6 +152,12 @@ def _annotation(row: sqlite3.Row) -> AnnotationRecord:
 
 
 _RUN_COLUMNS = {f.name for f in fields(RunRecord)}
+_VIDEO_COLUMNS = {f.name for f in fields(VideoRecord)} - {"id"}
+#: Columns added to ``videos`` after the first release: an old database gains them.
+_VIDEO_MIGRATIONS = {
+    "state": "ALTER TABLE videos ADD COLUMN state TEXT NOT NULL DEFAULT 'ready'",
+    "error": "ALTER TABLE videos ADD COLUMN error TEXT",
+}
 
 
 # ---------------------------------------------------------------------------- annotation
@@ -317,6 +330,10 @@ class Store(AnnotationStoreMixin):
         with self._lock:
             self._conn.executescript(_SCHEMA)  # idempotent; commits on its own
             self._conn.executescript(_ANNOTATION_SCHEMA)
+            have = {r["name"] for r in self._conn.execute("PRAGMA table_info(videos)")}
+            for column, sql in _VIDEO_MIGRATIONS.items():
+                if column not in have:
+                    self._conn.execute(sql)
             self._conn.execute(f"PRAGMA user_version={SCHEMA_VERSION}")
 
     def close(self) -> None:
@@ -366,6 +383,22 @@ class Store(AnnotationStoreMixin):
 
     def list_videos(self) -> list[VideoRecord]:
         return [_video(r) for r in self._query("SELECT * FROM videos ORDER BY created_at, id")]
+
+    def update_video(self, video_id: str, **changes: Any) -> VideoRecord | None:
+        """Set columns of a video; returns it updated (None when it is gone)."""
+        unknown = set(changes) - _VIDEO_COLUMNS
+        if unknown:
+            raise ValueError(f"unknown video columns {sorted(unknown)}")
+        if "init_box" in changes and changes["init_box"] is not None:
+            changes["init_box"] = json.dumps(list(changes["init_box"]))
+        sets = ", ".join(f"{k} = ?" for k in changes)
+        with self._tx() as c:
+            c.execute(f"UPDATE videos SET {sets} WHERE id = ?", (*changes.values(), video_id))
+        return self.get_video(video_id)
+
+    def videos_in_state(self, state: VideoState) -> list[VideoRecord]:
+        rows = self._query("SELECT * FROM videos WHERE state = ? ORDER BY created_at", (state,))
+        return [_video(r) for r in rows]
 
     def count_videos(self) -> int:
         return int(self._query("SELECT COUNT(*) AS n FROM videos")[0]["n"])

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import threading
 from dataclasses import dataclass, field
-from typing import Annotated
+from typing import Annotated, Any
 
 from fastapi import Depends, Request
 
@@ -28,6 +28,7 @@ class Services:
     frames: FrameServer
     hub: EventHub
     runs: RunManager
+    ingest: Any = None  # app.ingest.Ingest: uploads processed in the background
     viser_url: str | None = None  # set by the viser integration when it runs
     annotation: AnnotationManager = field(default_factory=AnnotationManager)  # app.annotation
     _uploads: int = 0

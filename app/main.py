@@ -27,6 +27,7 @@ from app.debugger.model import save_groundtruth
 from app.deps import Services
 from app.errors import install_handlers
 from app.events import EventHub
+from app.ingest import Ingest
 from app.jobs import RunManager
 from app.media import FrameServer, open_video_checked
 from app.routers import annotation, health, login, recording, runs, videos
@@ -107,6 +108,8 @@ async def _lifespan(app: FastAPI) -> AsyncIterator[None]:
         torch.set_num_threads(settings.torch_threads)
     await run_in_threadpool(_recover, services)
     services.runs.start()
+    services.ingest.start()
+    services.ingest.resume()  # uploads a stopped server left processing
     app.state.debugger = None
     if settings.viser_port:
         from app.debugger.server import start_debugger  # imports viser: only when wanted
@@ -119,6 +122,7 @@ async def _lifespan(app: FastAPI) -> AsyncIterator[None]:
             await run_in_threadpool(app.state.debugger.stop)
             app.state.debugger, services.viser_url = None, None
         services.hub.end_streams()
+        services.ingest.stop()
         # The store stays open: a restarted lifespan (or a late worker) still uses it.
         await run_in_threadpool(services.runs.stop)
         services.frames.close()
@@ -132,13 +136,15 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     data.create()
     store = Store(data.database)
     hub = EventHub()
+    frames = FrameServer(data, settings)
     services = Services(
         settings=settings,
         data=data,
         store=store,
-        frames=FrameServer(data, settings),
+        frames=frames,
         hub=hub,
         runs=RunManager(store, data, hub, settings),
+        ingest=Ingest(store, data, frames, settings),
     )
     app = FastAPI(
         title="TIMR Studio",

@@ -216,8 +216,9 @@ def _check_pixels(width: int, height: int, limit: int, what: str) -> None:
         raise ApiError(413, f"{what} is {width}x{height}: more than {limit} pixels per frame")
 
 
-def open_video_checked(path: Path, settings: Settings) -> Sequence:
-    """The video as a sequence; 422 when PyAV cannot decode it, 413 for giant frames."""
+def _probe_video(path: Path, settings: Settings) -> None:
+    """The cheap checks (headers only): 422 when PyAV cannot open it as a video, 413 for
+    giant frames."""
     try:
         with av.open(str(path), mode="r") as container:
             if not container.streams.video:
@@ -227,6 +228,11 @@ def open_video_checked(path: Path, settings: Settings) -> Sequence:
     except (av.FFmpegError, OSError, UnicodeDecodeError) as exc:
         reason = getattr(exc, "strerror", None) or type(exc).__name__
         raise ApiError(422, f"not a readable video or zip of images ({reason})") from None
+
+
+def open_video_checked(path: Path, settings: Settings) -> Sequence:
+    """The video as a sequence; 422 when PyAV cannot decode it, 413 for giant frames."""
+    _probe_video(path, settings)
     try:
         seq = load_video(path, name="upload")
         _ = seq.width  # decodes frame 0 (kept by the reader for the first frame request)
@@ -237,35 +243,106 @@ def open_video_checked(path: Path, settings: Settings) -> Sequence:
     return seq
 
 
-def validate_upload(upload: Upload, folder: Path, settings: Settings) -> Media:
-    """Turn an uploaded file into a library item in ``folder`` (created here).
+@dataclass(frozen=True)
+class Pending:
+    """An upload in its video folder that passed the cheap checks, not yet decoded."""
 
-    On any error ``folder`` is removed again and :class:`ApiError` raised; the upload file
-    is always consumed.
-    """
+    kind: Literal["video", "images"]
+    source: Path  # the uploaded file: ``source<.ext>`` (a video) or ``upload.zip``
+    filename: str  # the library item's file, relative to the folder (``frames`` for zips)
+    size_bytes: int
+
+
+ZIP_NAME = "upload.zip"
+
+
+def precheck_upload(upload: Upload, folder: Path, settings: Settings) -> Pending:
+    """Move an uploaded file into ``folder`` (created here) after the checks that need no
+    decoding: empty files, zip names/types/sizes/ratios (before any decompression), a
+    video's container and stream headers. Milliseconds, whatever the size. On any error
+    ``folder`` is removed and :class:`ApiError` raised; the upload file is consumed."""
     folder.mkdir(parents=True)
     try:
         if upload.size == 0:
             raise ApiError(422, "the uploaded file is empty")
         if zipfile.is_zipfile(upload.path):
-            frames = folder / "frames"
-            _unpack_images(upload.path, frames, settings)
-            seq = load_sequences(frames)[0]
-            return Media("images", "frames", seq, None, 0, _folder_bytes(frames))
+            try:
+                with zipfile.ZipFile(upload.path) as zf:
+                    _image_entries(zf, settings)
+            except (zipfile.BadZipFile, zipfile.LargeZipFile, NotImplementedError) as exc:
+                raise ApiError(422, f"corrupt zip: {exc}") from None
+            dest = folder / ZIP_NAME
+            os.replace(upload.path, dest)
+            return Pending("images", dest, "frames", upload.size)
         suffix = Path(upload.filename).suffix.lower()
         filename = "source" + (suffix if suffix in VIDEO_SUFFIXES else "")
         final = folder / filename
         os.replace(upload.path, final)
-        seq = open_video_checked(final, settings)
-        source = seq.source
-        fps = getattr(source, "fps", None)
-        rotation = int(getattr(source, "rotation", 0))
-        return Media("video", filename, seq, fps, rotation, final.stat().st_size)
+        _probe_video(final, settings)
+        return Pending("video", final, filename, upload.size)
     except BaseException:
         shutil.rmtree(folder, ignore_errors=True)
         raise
     finally:
         upload.path.unlink(missing_ok=True)
+
+
+def process_pending(
+    pending: Pending,
+    folder: Path,
+    settings: Settings,
+    progress: Callable[[float], None] | None = None,
+) -> Media:
+    """The slow part: decode every frame once (a video: counts and timestamps; a zip: the
+    images unpacked under server-made names and each decoded). Raises :class:`ApiError`;
+    the caller removes the folder on failure. ``progress(0..1)`` for zips."""
+    if pending.kind == "images":
+        frames = folder / pending.filename
+        shutil.rmtree(frames, ignore_errors=True)  # a resumed job starts over
+        _unpack_images(pending.source, frames, settings, progress)
+        seq = load_sequences(frames)[0]
+        pending.source.unlink(missing_ok=True)
+        return Media("images", pending.filename, seq, None, 0, _folder_bytes(frames))
+    seq = open_video_checked(pending.source, settings)
+    source = seq.source
+    fps = getattr(source, "fps", None)
+    rotation = int(getattr(source, "rotation", 0))
+    return Media("video", pending.filename, seq, fps, rotation, pending.source.stat().st_size)
+
+
+def validate_upload(upload: Upload, folder: Path, settings: Settings) -> Media:
+    """Turn an uploaded file into a library item in ``folder`` (created here), all at once.
+
+    On any error ``folder`` is removed again and :class:`ApiError` raised; the upload file
+    is always consumed.
+    """
+    pending = precheck_upload(upload, folder, settings)
+    try:
+        return process_pending(pending, folder, settings)
+    except BaseException:
+        shutil.rmtree(folder, ignore_errors=True)
+        raise
+
+
+def read_fraction(path: Path) -> float | None:
+    """How far this process has read into ``path`` (0..1), from the offset of a file
+    descriptor open on it (Linux ``/proc/self/fdinfo``); None when it cannot tell. The
+    decoder reads a video front to back while indexing: its progress."""
+    try:
+        size = path.stat().st_size
+        target = str(path.resolve())
+        for fd in os.listdir("/proc/self/fd"):
+            try:
+                if os.readlink(f"/proc/self/fd/{fd}") != target:
+                    continue
+                with open(f"/proc/self/fdinfo/{fd}") as fh:
+                    pos = int(fh.readline().split()[1])
+                return min(1.0, pos / size) if size else None
+            except (OSError, ValueError, IndexError):
+                continue
+    except OSError:
+        return None
+    return None
 
 
 def _folder_bytes(folder: Path) -> int:
@@ -352,7 +429,12 @@ def _image_size(path: Path, limit: int, label: str) -> tuple[int, int]:
     return width, height
 
 
-def _unpack_images(zip_path: Path, dest: Path, settings: Settings) -> None:
+def _unpack_images(
+    zip_path: Path,
+    dest: Path,
+    settings: Settings,
+    progress: Callable[[float], None] | None = None,
+) -> None:
     dest.mkdir()
     try:
         with zipfile.ZipFile(zip_path) as zf:
@@ -377,6 +459,8 @@ def _unpack_images(zip_path: Path, dest: Path, settings: Settings) -> None:
                 except SequenceError:
                     detail = f"zip member {original!r} is not a readable image"
                     raise ApiError(422, detail) from None
+                if progress is not None:
+                    progress((i + 1) / len(entries))
     except (zipfile.BadZipFile, zipfile.LargeZipFile, NotImplementedError, EOFError) as exc:
         raise ApiError(422, f"corrupt zip: {exc}") from None
     except RuntimeError as exc:  # zipfile: bad password / unsupported features

@@ -48,6 +48,14 @@ class VideoOut(BaseModel):
     size_bytes: int
     init_box: list[float] | None = Field(description="a suggested first box (the demo's)")
     created_at: float
+    state: Literal["processing", "ready", "failed"] = Field(
+        description="processing: decoding in the background (frames, width, height are 0 "
+        "until ready); failed: see error"
+    )
+    error: str | None = None
+    progress: float | None = Field(
+        default=None, description="while processing: 0..1 (null when unknown)"
+    )
 
     model_config = ConfigDict(from_attributes=True)  # read straight off a VideoRecord
 

@@ -10,10 +10,18 @@ from app.errors import ApiError, not_found
 from tracker_core.boxes import Box
 
 
-def require_video(services: Services, video_id: str) -> VideoRecord:
+def require_video(services: Services, video_id: str, ready: bool = True) -> VideoRecord:
+    """The video; 404 when unknown, and 409 while it is still processing or when its
+    processing failed (unless ``ready=False``: reading or deleting the record itself)."""
     video = services.store.get_video(video_id)
     if video is None:
         raise not_found("video", video_id)
+    if ready and video.state != "ready":
+        reason = "is still being processed" if video.state == "processing" else "failed"
+        detail = f"video {video_id} {reason}"
+        if video.error:
+            detail += f": {video.error}"
+        raise ApiError(409, detail)
     return video
 
 

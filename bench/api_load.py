@@ -5,9 +5,10 @@
 
 Measures
 - upload: a ``--upload-mb`` file of random bytes (streamed to disk, then refused as not a
-  video: the pure transfer rate) and a valid H.264 video of about the same size (transfer
-  plus validation, which decodes every frame), with the server's peak RSS (``VmHWM`` from
-  ``/proc/<pid>/status``) before and after;
+  video: the pure transfer rate) and a valid H.264 video of about the same size: the
+  response time (transfer plus the cheap checks; decoding runs in the background) and the
+  time until it is ``ready`` (every frame decoded), with the server's peak RSS (``VmHWM``
+  from ``/proc/<pid>/status``) before and after;
 - events: SSE events per second while a run is live (bounded by the tracker) and when a
   finished run's history is replayed (the server's own rate), with 1 and 10 subscribers;
 - frames: ``GET /api/videos/{id}/frames/{i}.jpg`` latency (median, p95) and throughput with
@@ -170,11 +171,24 @@ def tracking_video(path: Path, n_frames: int) -> tuple[Path, list[float]]:
 
 
 def measure_upload(server: Server, path: Path, label: str) -> dict[str, object]:
+    """The upload's response time (the bytes on disk and the cheap checks), then, for an
+    accepted video, the time until the background processing made it ``ready``."""
     before = server.memory()
     with httpx.Client(base_url=server.base, timeout=600) as http, path.open("rb") as fh:
         t0 = time.perf_counter()
         r = http.post("/api/videos", files={"file": (path.name, fh, "application/octet-stream")})
         seconds = time.perf_counter() - t0
+        ready = None
+        state = r.json().get("state") if r.status_code == 201 else None
+        progress: list[float] = []
+        while state == "processing":
+            time.sleep(0.2)
+            video = http.get(f"/api/videos/{r.json()['id']}").json()
+            state = video["state"]
+            if video.get("progress") is not None:
+                progress.append(video["progress"])
+        if state is not None:
+            ready = time.perf_counter() - t0
     after = server.memory()
     size = path.stat().st_size
     return {
@@ -183,6 +197,9 @@ def measure_upload(server: Server, path: Path, label: str) -> dict[str, object]:
         "MB": size / MB,
         "seconds": seconds,
         "MB/s": size / MB / seconds,
+        "to_ready_s": ready,
+        "final_state": state,
+        "progress_seen": f"{min(progress):.2f}..{max(progress):.2f}" if progress else "",
         "rss_before": before["VmRSS"],
         "peak_rss": after["VmHWM"],
         "detail": r.json().get("detail", "") if r.status_code >= 400 else r.json()["id"],
@@ -351,7 +368,8 @@ def main() -> int:
         server.stop()
 
     print()
-    print(table(uploads, ["what", "status", "MB", "seconds", "MB/s", "rss_before", "peak_rss"]))
+    columns = ["what", "status", "MB", "seconds", "MB/s", "to_ready_s", "final_state"]
+    print(table(uploads, [*columns, "progress_seen", "rss_before", "peak_rss"]))
     print("(RSS in MB; peak_rss is the server's VmHWM after the upload)")
     print()
     print(table(events, ["what", "events", "seconds", "events/s", "note"]))

@@ -150,7 +150,7 @@ class Session:
     # ------------------------------------------------------------------ library
     def _refresh_videos(self) -> None:
         with self.lock:
-            videos = self.services.store.list_videos()
+            videos = [v for v in self.services.store.list_videos() if v.state == "ready"]
             labels = {f"{v.name} · {v.id[:6]}": v.id for v in videos}
             self._video_labels = labels
             files = sorted(p.name for p in self.services.data.weights.glob("*") if p.is_file())

@@ -12,7 +12,7 @@ from app.annotation.manager import video_track
 from app.db import AnnotationRecord, VideoRecord
 from app.deps import ServicesDep
 from app.errors import ApiError, not_found
-from app.media import display_name, receive_upload, validate_upload
+from app.media import display_name, precheck_upload, receive_upload
 from app.schemas import AnnotationIn, AnnotationOut, TrackOut, VideoOut
 from app.settings import SettingsDep
 from app.storage import ID_PATTERN, new_id
@@ -56,6 +56,7 @@ _ERRORS: dict[int | str, dict[str, Any]] = {
     response_model=VideoOut,
     openapi_extra=_UPLOAD_BODY,
     responses={
+        409: {"description": "the library is full"},
         413: {"description": "over the size, count or pixel limits"},
         415: {"description": "not multipart/form-data"},
         422: {"description": "not a decodable video or a valid zip of images"},
@@ -66,8 +67,16 @@ async def upload_video(
     services: ServicesDep,
     request: Request,
     settings: SettingsDep,
+    wait: Annotated[
+        bool,
+        Query(description="answer only once the video is ready (or with the error)"),
+    ] = False,
 ) -> VideoOut:
-    """Upload a video file or a zip of images (streamed to disk, then validated)."""
+    """Upload a video file or a zip of images: streamed to disk, checked cheaply (headers,
+    zip listing), and answered at once with the video ``processing``; decoding and
+    indexing run in the background (``state`` becomes ``ready`` or ``failed`` with
+    ``error``; ``progress`` 0..1 meanwhile). ``?wait=true`` answers when it is done, with
+    the error status (and nothing kept) when it failed."""
     if services.store.count_videos() >= settings.max_videos:
         raise ApiError(409, f"the library is full ({settings.max_videos} videos): delete some")
     services.begin_upload()
@@ -76,43 +85,58 @@ async def upload_video(
         dest = services.data.upload_path(video_id)
         upload = await receive_upload(request, dest, settings.max_upload_bytes)
         folder = services.data.video_dir(video_id)
-        media = await run_in_threadpool(validate_upload, upload, folder, settings)
+        pending = await run_in_threadpool(precheck_upload, upload, folder, settings)
     finally:
         services.end_upload()
-    seq = media.sequence
     record = VideoRecord(
         id=video_id,
         name=display_name(upload.name or upload.filename, video_id),
-        kind=media.kind,
-        filename=media.filename,
-        frames=len(seq),
-        fps=media.fps,
-        width=seq.width,
-        height=seq.height,
-        rotation=media.rotation,
-        size_bytes=media.size_bytes,
+        kind=pending.kind,
+        filename=pending.filename,
+        frames=0,
+        fps=None,
+        width=0,
+        height=0,
+        rotation=0,
+        size_bytes=pending.size_bytes,
         init_box=None,
         created_at=time.time(),
+        state="processing",
     )
     services.store.add_video(record)
-    services.frames.adopt(video_id, seq)
-    return VideoOut.from_record(record)
+    services.ingest.submit(video_id, pending)
+    if wait:
+        error = await run_in_threadpool(services.ingest.wait, video_id)
+        if error is not None:  # as before background processing: an error, nothing kept
+            services.store.delete_video(video_id)
+            raise error
+    return _out(services, require_video(services, video_id, ready=False))
+
+
+def _out(services: Any, video: VideoRecord) -> VideoOut:
+    out = VideoOut.from_record(video)
+    if video.state == "processing":
+        out.progress = services.ingest.progress(video.id)
+    return out
 
 
 @router.get("", response_model=list[VideoOut])
 def list_videos(services: ServicesDep) -> list[VideoOut]:
-    return [VideoOut.from_record(v) for v in services.store.list_videos()]
+    return [_out(services, v) for v in services.store.list_videos()]
 
 
 @router.get("/{video_id}", response_model=VideoOut, responses=_ERRORS)
 def get_video(video_id: VideoId, services: ServicesDep) -> VideoOut:
-    return VideoOut.from_record(require_video(services, video_id))
+    """The video, whatever its state (``processing`` with ``progress``, ``ready``,
+    ``failed`` with ``error``)."""
+    return _out(services, require_video(services, video_id, ready=False))
 
 
 @router.delete("/{video_id}", status_code=204, responses=_ERRORS)
 def delete_video(video_id: VideoId, services: ServicesDep) -> Response:
-    """Delete a video, its files, its annotations and its runs (running ones are stopped)."""
-    require_video(services, video_id)
+    """Delete a video, its files, its annotations and its runs (running ones are stopped);
+    any state (a processing one's job drops its result)."""
+    require_video(services, video_id, ready=False)
     runs = services.store.list_runs(video_id=video_id, limit=1_000_000)
     for run in runs:
         services.runs.request_stop(run.id, "deleted")

@@ -68,22 +68,47 @@ async function refreshVideos() {
   state.videos = await api("GET", "/api/videos");
   const body = $("videos").querySelector("tbody");
   body.replaceChildren();
-  for (const v of state.videos) {
-    const exports = el("td");
-    for (const f of ["otb", "got10k", "csv", "json"]) {
-      exports.append(el("a", { href: `/api/videos/${v.id}/track?format=${f}` }, f));
+  for (const v of state.videos) body.append(videoRow(v));
+  const ready = state.videos.filter((v) => v.state === "ready");
+  const waiting = state.videos.find((v) => v.id === state.awaiting);
+  if (waiting && waiting.state !== "processing") { // the upload of this tab finished
+    state.awaiting = null;
+    if (waiting.state === "ready") {
+      say("upload-status", `added ${waiting.name} (${waiting.frames} frames)`);
+      selectVideo(waiting.id);
+    } else {
+      say("upload-status", `${waiting.name}: ${waiting.error}`, true);
     }
-    const row = el("tr", { class: state.video && state.video.id === v.id ? "selected" : "" },
-      el("td", {}, el("a", { href: "#", onclick: (e) => { e.preventDefault(); selectVideo(v.id); } }, v.name)),
-      el("td", {}, v.frames),
-      el("td", {}, `${v.width}×${v.height}, ${fmtBytes(v.size_bytes)}`),
-      el("td", {}, v.fps ? v.fps.toFixed(2) : "–"),
-      exports,
-      el("td", {}, el("button", { type: "button", onclick: () => deleteVideo(v) }, "delete")),
-    );
-    body.append(row);
   }
-  if (!state.video && state.videos.length) selectVideo(state.videos[0].id);
+  if (!state.video && ready.length) selectVideo(ready[0].id);
+  clearTimeout(state.videoPoll); // uploads being processed: watch their progress
+  if (state.videos.some((v) => v.state === "processing")) {
+    state.videoPoll = setTimeout(refreshVideos, 1000);
+  }
+}
+
+function videoRow(v) {
+  const remove = el("td", {}, el("button", { type: "button", onclick: () => deleteVideo(v) }, "delete"));
+  if (v.state !== "ready") { // processing (with progress) or failed (with the reason)
+    const pct = v.progress === null || v.progress === undefined ? "" : ` ${Math.round(100 * v.progress)} %`;
+    const what = v.state === "processing" ? `processing…${pct}` : `failed: ${v.error}`;
+    return el("tr", { class: `video-${v.state}` },
+      el("td", {}, v.name),
+      el("td", { colspan: 4, class: v.state === "failed" ? "error" : "muted" }, what),
+      remove);
+  }
+  const exports = el("td");
+  for (const f of ["otb", "got10k", "csv", "json"]) {
+    exports.append(el("a", { href: `/api/videos/${v.id}/track?format=${f}` }, f));
+  }
+  return el("tr", { class: state.video && state.video.id === v.id ? "selected" : "" },
+    el("td", {}, el("a", { href: "#", onclick: (e) => { e.preventDefault(); selectVideo(v.id); } }, v.name)),
+    el("td", {}, v.frames),
+    el("td", {}, `${v.width}×${v.height}, ${fmtBytes(v.size_bytes)}`),
+    el("td", {}, v.fps ? v.fps.toFixed(2) : "–"),
+    exports,
+    remove,
+  );
 }
 
 async function deleteVideo(v) {
@@ -108,16 +133,16 @@ function upload(event) {
   bar.hidden = false;
   bar.value = 0;
   xhr.upload.onprogress = (e) => { if (e.lengthComputable) bar.value = e.loaded / e.total; };
-  xhr.upload.onload = () => say("upload-status", "validating…");
+  xhr.upload.onload = () => say("upload-status", "checking…");
   xhr.onload = async () => {
     bar.hidden = true;
     let data = {};
     try { data = JSON.parse(xhr.responseText); } catch (_) { /* not JSON */ }
-    if (xhr.status === 201) {
-      say("upload-status", `added ${data.name} (${data.frames} frames)`);
+    if (xhr.status === 201) { // on disk; decoded in the background (see the list)
+      say("upload-status", `${data.name}: processing…`);
       $("upload-form").reset();
+      state.awaiting = data.id;
       await refreshVideos();
-      selectVideo(data.id);
     } else {
       say("upload-status", data.detail || `upload failed (${xhr.status})`, true);
     }
@@ -132,7 +157,7 @@ function upload(event) {
 
 async function selectVideo(id) {
   const v = state.videos.find((x) => x.id === id);
-  if (!v) return;
+  if (!v || v.state !== "ready") return;
   state.video = v;
   state.frame = 0;
   $("viewer").hidden = false;

@@ -80,8 +80,12 @@ def running_app(data_dir: Path, **overrides: Any) -> Iterator[TestClient]:
         yield client
 
 
-def upload(client: TestClient, data: bytes, filename: str = "clip.mp4", **fields: str):
-    return client.post("/api/videos", files={"file": (filename, data)}, data=fields)
+def upload(
+    client: TestClient, data: bytes, filename: str = "clip.mp4", wait: bool = True, **fields: str
+):
+    """POST /api/videos; by default ``?wait=true`` (answered once the video is ready)."""
+    params = {"wait": "true"} if wait else {}
+    return client.post("/api/videos", files={"file": (filename, data)}, data=fields, params=params)
 
 
 def wait_for(client: TestClient, run_id: str, statuses: set[str], timeout: float = 60.0) -> dict:

@@ -254,7 +254,7 @@ def test_two_clients_editing_the_same_video(tmp_path, clip):
     data, gt = clip
     with serve(app_settings(tmp_path)) as url:
         with httpx.Client(base_url=url, timeout=60) as c:
-            r = c.post("/api/videos", files={"file": ("clip.mp4", data)})
+            r = c.post("/api/videos?wait=true", files={"file": ("clip.mp4", data)})
             vid = r.json()["id"]
             c.put(f"/api/videos/{vid}/workflow", json={"tracker": "csrt"})
         errors: list[str] = []

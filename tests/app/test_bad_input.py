@@ -138,7 +138,7 @@ def bad_uploads(media):
 def test_bad_upload(env, bad_uploads, case):
     status, kwargs = bad_uploads[case]
     before = _snapshot(env)
-    r = env["client"].post("/api/videos", **kwargs)
+    r = env["client"].post("/api/videos", params={"wait": "true"}, **kwargs)
     assert r.status_code == status, (case, r.status_code, r.text)
     assert isinstance(r.json()["detail"], str) and r.json()["detail"]
     assert _snapshot(env) == before

@@ -29,7 +29,9 @@ def env(tmp_path_factory, media):
     tmp = tmp_path_factory.mktemp("login")
     with running_app(tmp, token=TOKEN, viser_port=_free_port()) as client:
         auth = {"Authorization": f"Bearer {TOKEN}"}
-        r = client.post("/api/videos", files={"file": ("clip.mp4", media["v12"])}, headers=auth)
+        r = client.post(
+            "/api/videos?wait=true", files={"file": ("clip.mp4", media["v12"])}, headers=auth
+        )
         assert r.status_code == 201, r.text
         video = r.json()
         run = client.post(

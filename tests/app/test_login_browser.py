@@ -46,7 +46,8 @@ def server(tmp_path_factory, media) -> Iterator[tuple[str, str, str, object]]:
         serve(settings, app) as base,
         httpx.Client(base_url=base, timeout=120, headers=auth) as http,
     ):
-        video = http.post("/api/videos", files={"file": ("clip.mp4", media["v12"])}).json()
+        video = http.post("/api/videos?wait=true", files={"file": ("clip.mp4", media["v12"])})
+        video = video.json()
         run = http.post(
             "/api/runs", json={"video_id": video["id"], "box": media["box12"], "max_frames": 3}
         ).json()

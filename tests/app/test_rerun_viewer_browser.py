@@ -31,7 +31,8 @@ def server(tmp_path_factory, media) -> Iterator[tuple[str, str]]:
     """(base URL, id of a finished 4-frame run)."""
     data_dir = tmp_path_factory.mktemp("viewer-data")
     with serve(app_settings(data_dir)) as base, httpx.Client(base_url=base, timeout=120) as http:
-        video = http.post("/api/videos", files={"file": ("clip.mp4", media["v12"])}).json()
+        video = http.post("/api/videos?wait=true", files={"file": ("clip.mp4", media["v12"])})
+        video = video.json()
         run = http.post(
             "/api/runs", json={"video_id": video["id"], "box": media["box12"], "max_frames": 4}
         ).json()

@@ -16,7 +16,8 @@ def test_real_server_upload_run_and_live_events(tmp_path, media):
     settings = app_settings(tmp_path, max_upload_bytes=1_000_000)
     with serve(settings) as base, httpx.Client(base_url=base, timeout=60) as http:
         assert http.get("/api/health").json()["status"] == "ok"
-        video = http.post("/api/videos", files={"file": ("clip.mp4", media["v12"])}).json()
+        video = http.post("/api/videos?wait=true", files={"file": ("clip.mp4", media["v12"])})
+        video = video.json()
         r = http.post(
             "/api/runs", json={"video_id": video["id"], "box": media["box12"], "max_frames": 4}
         )
