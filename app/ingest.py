@@ -26,6 +26,7 @@ import threading
 from dataclasses import dataclass, field
 from pathlib import Path
 
+from app import groundtruth
 from app.db import Store, VideoRecord
 from app.errors import ApiError
 from app.media import ZIP_NAME, FrameServer, Pending, process_pending, read_fraction
@@ -151,6 +152,7 @@ class Ingest:
                 return  # deleted while processing
             raise ApiError(422, f"processing failed: {type(exc).__name__}") from exc
         seq = media.sequence
+        groundtruth.apply_pending(folder, len(seq))  # sent with the upload: 422 if it misfits
         updated = self._store.update_video(
             job.video_id,
             kind=media.kind,

@@ -19,6 +19,7 @@ from fastapi import FastAPI
 from fastapi.concurrency import run_in_threadpool
 from fastapi.responses import FileResponse, JSONResponse, Response
 from fastapi.staticfiles import StaticFiles
+from fastapi_offline import FastAPIOffline
 
 from app import __version__
 from app.db import Store, VideoRecord
@@ -146,7 +147,10 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         runs=RunManager(store, data, hub, settings),
         ingest=Ingest(store, data, frames, settings),
     )
-    app = FastAPI(
+    app = FastAPIOffline(  # /docs and /redoc with their assets served from the package
+        favicon_url="/favicon.svg",
+        static_url="/docs-static",
+        swagger_ui_parameters={"validatorUrl": None},  # no call to validator.swagger.io
         title="TIMR Studio",
         version=__version__,
         summary="Upload videos, run the TIMR tracker, watch it live, correct and export.",

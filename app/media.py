@@ -36,6 +36,7 @@ from starlette.requests import ClientDisconnect, Request
 
 from app.db import VideoRecord
 from app.errors import ApiError
+from app.groundtruth import format_of as gt_format_of
 from app.settings import Settings
 from app.storage import DataDir
 from tracker_core.datasets import (
@@ -54,6 +55,8 @@ log = logging.getLogger(__name__)
 _FRAMING_BYTES = 64 * 1024
 _FIELD_BYTES = 1024  # text fields (the display name) are short
 _TEXT_FIELDS = frozenset({"name"})
+GT_FIELD = "groundtruth"  # an optional second file: the video's annotations
+GT_BYTES = 16 * 1024 * 1024
 _DIGITS = re.compile(r"(\d+)")
 _CONTROL = re.compile(r"[\x00-\x1f\x7f]")
 
@@ -69,6 +72,7 @@ class Upload:
     filename: str  # as the client named it: only for display and the suffix
     size: int
     name: str | None  # the optional "name" field
+    groundtruth: tuple[str, bytes] | None = None  # the optional "groundtruth" file: name, bytes
 
 
 class _Receiver:
@@ -86,6 +90,8 @@ class _Receiver:
         self._headers: dict[str, str] = {}
         self._target: Literal["file", "field", "skip"] = "skip"
         self._field: bytearray | None = None
+        self._field_limit = _FIELD_BYTES
+        self.gt_filename: str | None = None
 
     def callbacks(self) -> dict[str, Callable[..., None]]:
         return {
@@ -122,7 +128,13 @@ class _Receiver:
             self._target = "file"
         elif field_name in _TEXT_FIELDS and filename is None and field_name not in self.fields:
             self._field = self.fields[field_name] = bytearray()
+            self._field_limit = _FIELD_BYTES
             self._target = "field"  # anything else is skipped unread: nothing to pile up
+        elif field_name == GT_FIELD and field_name not in self.fields:
+            self.gt_filename = filename.decode("utf-8", "replace") if filename else "groundtruth"
+            self._field = self.fields[field_name] = bytearray()
+            self._field_limit = GT_BYTES
+            self._target = "field"
 
     def _part_data(self, data: bytes, start: int, end: int) -> None:
         if self._target == "file":
@@ -132,8 +144,9 @@ class _Receiver:
             assert self._fh is not None
             self._fh.write(data[start:end])
         elif self._target == "field" and self._field is not None:
-            if len(self._field) + end - start > _FIELD_BYTES:
-                raise ApiError(422, f"form fields are limited to {_FIELD_BYTES} bytes")
+            if len(self._field) + end - start > self._field_limit:
+                status = 413 if self._field_limit == GT_BYTES else 422
+                raise ApiError(status, f"form fields are limited to {self._field_limit} bytes")
             self._field.extend(data[start:end])
 
     def _part_end(self) -> None:
@@ -181,11 +194,13 @@ async def receive_upload(request: Request, dest: Path, limit: int) -> Upload:
         raise
     receiver.close()
     name = receiver.fields.get("name")
+    gt = receiver.fields.get(GT_FIELD)
     return Upload(
         dest,
         receiver.filename,
         receiver.size,
         name.decode("utf-8", "replace") if name else None,
+        None if gt is None else (receiver.gt_filename or "groundtruth", bytes(gt)),
     )
 
 
@@ -381,6 +396,8 @@ def _image_entries(zf: zipfile.ZipFile, settings: Settings) -> list[zipfile.ZipI
         if base.startswith(".") or info.filename.startswith("__MACOSX/"):
             continue  # Finder and editor droppings
         if Path(base).suffix.lower() not in IMAGE_SUFFIXES:
+            if gt_format_of(base) is not None:
+                continue  # ground truth travelling with the frames (zip_groundtruth)
             raise ApiError(422, f"zip member {info.filename!r} is not an image")
         images.append(info)
         if len(images) > settings.max_zip_files:
@@ -398,6 +415,33 @@ def _image_entries(zf: zipfile.ZipFile, settings: Settings) -> list[zipfile.ZipI
             413, f"the zip's compression ratio {total / max(packed, 1):.0f}:1 looks like a zip bomb"
         )
     return sorted(images, key=lambda i: _natural_key(i.filename))
+
+
+def zip_groundtruth(zip_path: Path) -> tuple[str, bytes] | None:
+    """A ground-truth member of an image zip (``groundtruth_rect.txt``, ``groundtruth.txt``,
+    a ``.csv`` or ``.json``): its name and bytes; 422 when there are several."""
+    with zipfile.ZipFile(zip_path) as zf:
+        found = [
+            i
+            for i in zf.infolist()
+            if not i.is_dir()
+            and not i.filename.startswith("__MACOSX/")
+            and not i.filename.rsplit("/", 1)[-1].startswith(".")
+            and gt_format_of(i.filename) is not None
+        ]
+        if not found:
+            return None
+        if len(found) > 1:
+            names = ", ".join(repr(i.filename) for i in found)
+            raise ApiError(422, f"the zip holds several ground truth files: {names}")
+        info = found[0]
+        if info.file_size > GT_BYTES:
+            raise ApiError(413, f"{info.filename!r} is over {GT_BYTES} bytes")
+        with zf.open(info) as src:
+            data = src.read(GT_BYTES + 1)
+        if len(data) > GT_BYTES:
+            raise ApiError(413, f"{info.filename!r} is over {GT_BYTES} bytes")
+        return info.filename, data
 
 
 def _copy_limited(zf: zipfile.ZipFile, info: zipfile.ZipInfo, dest: Path, budget: int) -> int:

@@ -56,6 +56,7 @@ class VideoOut(BaseModel):
     progress: float | None = Field(
         default=None, description="while processing: 0..1 (null when unknown)"
     )
+    has_groundtruth: bool = False
 
     model_config = ConfigDict(from_attributes=True)  # read straight off a VideoRecord
 
@@ -91,6 +92,16 @@ class RunCreate(_Strict):
     )
 
 
+class GroundTruthScores(BaseModel):
+    """The run against the video's ground truth (``tracker_core.metrics.score_sequence``:
+    OTB/got10k one-pass) on the frames both have."""
+
+    auc: float = Field(description="area under the success curve (IoU thresholds 0..1)")
+    prec20: float = Field(description="precision at a 20 px centre error")
+    norm_prec20: float = Field(description="normalised precision at 0.2")
+    frames_scored: int
+
+
 class RunOut(BaseModel):
     id: str
     tracker: TrackerName = "timr-mt"
@@ -117,6 +128,10 @@ class RunOut(BaseModel):
     created_at: float
     started_at: float | None
     finished_at: float | None
+    scores: GroundTruthScores | None = Field(
+        default=None,
+        description="GET /api/runs/{id} only: against the video's ground truth (null: none)",
+    )
 
     model_config = ConfigDict(from_attributes=True)  # RunRecord, incl. its properties
 

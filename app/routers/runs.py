@@ -10,6 +10,7 @@ from fastapi import APIRouter, Header, Path, Query, Response
 from fastapi.concurrency import run_in_threadpool
 from fastapi.responses import StreamingResponse
 
+from app import groundtruth
 from app.db import (
     RESUMABLE,
     AnnotationRecord,
@@ -22,7 +23,7 @@ from app.db import (
 from app.deps import Services, ServicesDep
 from app.errors import ApiError
 from app.events import EventLog, history, stream
-from app.schemas import AnnotationIn, BoxesOut, RunCreate, RunOut
+from app.schemas import AnnotationIn, BoxesOut, GroundTruthScores, RunCreate, RunOut
 from app.storage import ID_PATTERN, new_id
 from app.tracks import otb_text, read_run_trace, traced_boxes
 from app.validation import check_box, check_frame, require_run, require_video
@@ -165,7 +166,22 @@ def list_runs(
 
 @router.get("/{run_id}", response_model=RunOut, responses=_ERRORS)
 def get_run(run_id: RunId, services: ServicesDep) -> RunOut:
-    return _out(services, require_run(services, run_id))
+    """The run; with ``scores`` against the video's ground truth when it has one."""
+    run = require_run(services, run_id)
+    out = _out(services, run)
+    out.scores = _scores(services, run)
+    return out
+
+
+def _scores(services: Services, run: RunRecord) -> GroundTruthScores | None:
+    video = services.store.get_video(run.video_id)
+    if video is None or video.state != "ready":
+        return None
+    gt = groundtruth.load(services.data.video_dir(video.id), video.frames)
+    if gt is None:
+        return None
+    scores = groundtruth.run_scores(traced_boxes(services.data.trace_path(run.id)), gt)
+    return None if scores is None else GroundTruthScores(**vars(scores))
 
 
 @router.delete("/{run_id}", status_code=204, responses=_ERRORS)

@@ -2,17 +2,29 @@
 
 from __future__ import annotations
 
+import shutil
 import time
+from pathlib import Path as FsPath
 from typing import Annotated, Any
 
-from fastapi import APIRouter, Path, Query, Request, Response
+import numpy as np
+from fastapi import APIRouter, File, Path, Query, Request, Response, UploadFile
 from fastapi.concurrency import run_in_threadpool
 
+from app import groundtruth
 from app.annotation.manager import video_track
 from app.db import AnnotationRecord, VideoRecord
 from app.deps import ServicesDep
 from app.errors import ApiError, not_found
-from app.media import display_name, precheck_upload, receive_upload
+from app.media import (
+    GT_BYTES,
+    Pending,
+    Upload,
+    display_name,
+    precheck_upload,
+    receive_upload,
+    zip_groundtruth,
+)
 from app.schemas import AnnotationIn, AnnotationOut, TrackOut, VideoOut
 from app.settings import SettingsDep
 from app.storage import ID_PATTERN, new_id
@@ -38,6 +50,12 @@ _UPLOAD_BODY = {
                             "images (frames in natural name order)",
                         },
                         "name": {"type": "string", "maxLength": 120},
+                        "groundtruth": {
+                            "type": "string",
+                            "format": "binary",
+                            "description": "optional annotations: groundtruth_rect.txt (OTB), "
+                            "groundtruth.txt (GOT-10k/VOT), or our .csv/.json export",
+                        },
                     },
                 }
             }
@@ -86,6 +104,11 @@ async def upload_video(
         upload = await receive_upload(request, dest, settings.max_upload_bytes)
         folder = services.data.video_dir(video_id)
         pending = await run_in_threadpool(precheck_upload, upload, folder, settings)
+        try:
+            await run_in_threadpool(_pending_groundtruth, upload, pending, folder)
+        except BaseException:
+            shutil.rmtree(folder, ignore_errors=True)
+            raise
     finally:
         services.end_upload()
     record = VideoRecord(
@@ -113,10 +136,26 @@ async def upload_video(
     return _out(services, require_video(services, video_id, ready=False))
 
 
+def _pending_groundtruth(upload: Upload, pending: Pending, folder: FsPath) -> None:
+    """Ground truth sent with the upload (field ``groundtruth``, or inside an image zip):
+    every check but the frame count now (422 at once), kept until the video is decoded."""
+    gt = upload.groundtruth
+    if gt is None and pending.kind == "images":
+        gt = zip_groundtruth(pending.source)
+    if gt is None:
+        return
+    fmt = groundtruth.resolve_format(gt[0], None)
+    groundtruth.parse(gt[1], fmt, None)
+    groundtruth.keep_pending(folder, gt[1], fmt)
+
+
 def _out(services: Any, video: VideoRecord) -> VideoOut:
     out = VideoOut.from_record(video)
     if video.state == "processing":
         out.progress = services.ingest.progress(video.id)
+    out.has_groundtruth = video.state == "ready" and groundtruth.has(
+        services.data.video_dir(video.id)
+    )
     return out
 
 
@@ -232,3 +271,64 @@ def get_track(
         media_type=MEDIA_TYPES[format],
         headers={"Content-Disposition": f'attachment; filename="{filename}"'},
     )
+
+
+# --------------------------------------------------------------------------- ground truth
+
+
+@router.put("/{video_id}/groundtruth", responses={**_ERRORS, 409: {"description": "not ready"}})
+async def put_groundtruth(
+    video_id: VideoId,
+    services: ServicesDep,
+    file: Annotated[UploadFile, File(description="the annotation file")],
+    format: Annotated[
+        groundtruth.GtFormat | None,
+        Query(description="otb | got10k | csv | json (default: from the file name)"),
+    ] = None,
+) -> dict[str, Any]:
+    """Attach (or replace) the video's ground truth: the debugger draws it with the IoU,
+    lists IoU failures, and ``GET /api/runs/{id}`` scores runs against it. A bad file
+    (row count, garbage, non-positive sizes) is a 422 and changes nothing."""
+    video = require_video(services, video_id)
+    data = await file.read(GT_BYTES + 1)
+    if len(data) > GT_BYTES:
+        raise ApiError(413, f"the ground truth file is over {GT_BYTES} bytes")
+    fmt = groundtruth.resolve_format(file.filename or "", format)
+    boxes = groundtruth.parse(data, fmt, video.frames)
+    groundtruth.store(services.data.video_dir(video_id), boxes)
+    return _gt_body(video, boxes, fmt)
+
+
+@router.get("/{video_id}/groundtruth", responses=_ERRORS)
+def get_groundtruth(video_id: VideoId, services: ServicesDep) -> dict[str, Any]:
+    """The ground truth: one ``[x, y, w, h]`` (0-based) or null per frame."""
+    video = require_video(services, video_id)
+    boxes = groundtruth.load(services.data.video_dir(video_id), video.frames)
+    if boxes is None:
+        raise not_found("ground truth of video", video_id)
+    return _gt_body(video, boxes, None)
+
+
+@router.delete("/{video_id}/groundtruth", status_code=204, responses=_ERRORS)
+def delete_groundtruth(video_id: VideoId, services: ServicesDep) -> Response:
+    require_video(services, video_id)
+    path = services.data.video_dir(video_id) / "groundtruth.txt"
+    if not path.is_file():
+        raise not_found("ground truth of video", video_id)
+    path.unlink()
+    return Response(status_code=204)
+
+
+def _gt_body(video: VideoRecord, boxes: np.ndarray, fmt: str | None) -> dict[str, Any]:
+    finite = np.isfinite(boxes).all(axis=1)
+    body: dict[str, Any] = {
+        "video_id": video.id,
+        "frames": video.frames,
+        "frames_with_box": int(finite.sum()),
+        "boxes": [
+            [float(v) for v in row] if ok else None for row, ok in zip(boxes, finite, strict=True)
+        ],
+    }
+    if fmt is not None:
+        body["format"] = fmt
+    return body

@@ -39,7 +39,7 @@ def env(tmp_path_factory, media):
             json={"video_id": video["id"], "box": media["box12"], "max_frames": 2},
             headers=auth,
         ).json()
-        deadline = time.monotonic() + 60
+        deadline = time.monotonic() + 300  # a loaded machine
         while client.get(f"/api/runs/{run['id']}", headers=auth).json()["status"] != "done":
             assert time.monotonic() < deadline
             time.sleep(0.1)

@@ -1,0 +1,51 @@
+"""``/docs`` (Swagger UI) and ``/redoc`` work offline: their assets come from the
+``fastapi-offline`` package through our origin. Headless Chromium with every request off
+the origin aborted (as without internet) must still render the API, and no request may
+leave the origin. Screenshot: ``out/test-artifacts/docs.png``."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import pytest
+
+from tests.app.helpers import app_settings, serve
+from tests.browser import CHROMIUM, FLAGS, MISSING
+
+sync_api = pytest.importorskip("playwright.sync_api", reason="playwright is not installed")
+if not CHROMIUM.exists():
+    pytest.skip(MISSING, allow_module_level=True)
+
+ARTIFACTS = Path(__file__).resolve().parents[2] / "out" / "test-artifacts"
+
+
+def test_docs_render_with_no_request_off_the_origin(tmp_path):
+    with serve(app_settings(tmp_path)) as base, sync_api.sync_playwright() as pw:
+        browser = pw.chromium.launch(executable_path=str(CHROMIUM), args=FLAGS)
+        page = browser.new_page(viewport={"width": 1280, "height": 900})
+        foreign: list[str] = []
+
+        def only_ours(route):
+            url = route.request.url
+            if url.startswith(base) or url.startswith(("data:", "blob:")):
+                route.continue_()
+            else:
+                foreign.append(url)
+                route.abort()
+
+        page.route("**/*", only_ours)
+        try:
+            page.goto(base + "/docs")
+            page.locator(".swagger-ui .info .title").wait_for(timeout=60_000)
+            assert "TIMR Studio" in page.locator(".swagger-ui .info .title").inner_text()
+            page.locator("text=/api/videos").first.wait_for(timeout=30_000)
+            page.get_by_text("POST").first.wait_for()
+            ARTIFACTS.mkdir(parents=True, exist_ok=True)
+            page.screenshot(path=str(ARTIFACTS / "docs.png"))
+            page.goto(base + "/redoc")
+            page.get_by_text("TIMR Studio").first.wait_for(timeout=60_000)
+            page.locator("text=/api/videos").first.wait_for(timeout=30_000)
+            page.screenshot(path=str(ARTIFACTS / "redoc.png"))
+        finally:
+            browser.close()
+    assert not foreign, f"requests left the origin: {foreign}"
