@@ -28,7 +28,13 @@ from app.db import ACTIVE, RunRecord, VideoRecord
 from app.debugger import control
 from app.debugger.geometry import XYWH, FrameGeometry
 from app.debugger.host import Host
-from app.debugger.model import Failure, LiveTrace, find_failures, load_groundtruth
+from app.debugger.model import (
+    GROUNDTRUTH_FILE,
+    Failure,
+    LiveTrace,
+    find_failures,
+    load_groundtruth,
+)
 from app.debugger.panel import NO_COMPARE, NO_RUN, build_panel
 from app.debugger.playback import Player
 from app.debugger.render import WHITE, render, update_curve
@@ -61,6 +67,7 @@ class Session:
         self.render_seconds: list[float] = []  # server-side time of each render (bench)
         self.iteration_shown: Any = None  # the IterationView drawn last
         self.curve_data: tuple[np.ndarray, ...] | None = None
+        self._gt_seen: float | None = None  # mtime of the ground truth file last loaded
         self._video_labels: dict[str, str] = {}
         self._run_labels: dict[str, str] = {}
         self._runs_seen: tuple[tuple[str, str, int], ...] = ()
@@ -162,6 +169,10 @@ class Session:
             gone = self.video is not None and self.video.id not in labels.values()
             if labels and (self.video is None or gone):
                 self.select_video(videos[0].id)
+            elif self.video is not None and self._gt_stamp() != self._gt_seen:
+                self._load_groundtruth()  # attached, replaced or removed meanwhile
+                self._after_trace_change()
+                self.render()
 
     def label_of_video(self, video_id: str) -> str | None:
         return next((k for k, v in self._video_labels.items() if v == video_id), None)
@@ -178,9 +189,7 @@ class Session:
                 with self.quiet():
                     panel.video_dd.value = label
             self.video = video
-            self.groundtruth = load_groundtruth(
-                self.services.data.video_dir(video.id), video.frames
-            )
+            self._load_groundtruth()
             self.frame = 0
             self.selection = video.init_box
             self.scene.reset(video.width, video.height, self._on_drag)
@@ -198,6 +207,20 @@ class Session:
                 self._update_links()
             self.scene.fit_camera()
             self.render()
+
+    def _gt_stamp(self) -> float | None:
+        assert self.video is not None
+        path = self.services.data.video_dir(self.video.id) / GROUNDTRUTH_FILE
+        try:
+            return path.stat().st_mtime_ns
+        except OSError:
+            return None
+
+    def _load_groundtruth(self) -> None:
+        assert self.video is not None
+        self._gt_seen = self._gt_stamp()
+        folder = self.services.data.video_dir(self.video.id)
+        self.groundtruth = load_groundtruth(folder, self.video.frames)
 
     def gt_box(self, i: int) -> XYWH | None:
         if self.groundtruth is None or not 0 <= i < len(self.groundtruth):
