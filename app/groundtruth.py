@@ -76,7 +76,7 @@ def _lines_format(data: bytes, fmt: GtFormat) -> np.ndarray:
         try:
             return read_boxes(name, one_based=fmt == "otb", allow_polygon=fmt == "got10k")
         except SequenceError as exc:
-            raise ApiError(422, f"ground truth: {str(exc).replace(name, 'line')}") from None
+            raise ApiError(422, f"ground truth {str(exc).replace(name + ':', 'line ')}") from None
     finally:
         Path(name).unlink(missing_ok=True)
 

@@ -34,17 +34,18 @@ def test_docs_render_with_no_request_off_the_origin(tmp_path):
                 route.abort()
 
         page.route("**/*", only_ours)
+        page.set_default_timeout(120_000)  # a 1.5 MB bundle from a loaded test machine
         try:
-            page.goto(base + "/docs")
-            page.locator(".swagger-ui .info .title").wait_for(timeout=60_000)
+            page.goto(base + "/docs", wait_until="commit")
+            page.locator(".swagger-ui .info .title").wait_for()
             assert "TIMR Studio" in page.locator(".swagger-ui .info .title").inner_text()
-            page.locator("text=/api/videos").first.wait_for(timeout=30_000)
+            page.get_by_text("/api/videos", exact=True).first.wait_for()
             page.get_by_text("POST").first.wait_for()
             ARTIFACTS.mkdir(parents=True, exist_ok=True)
             page.screenshot(path=str(ARTIFACTS / "docs.png"))
-            page.goto(base + "/redoc")
-            page.get_by_text("TIMR Studio").first.wait_for(timeout=60_000)
-            page.locator("text=/api/videos").first.wait_for(timeout=30_000)
+            page.goto(base + "/redoc", wait_until="commit")
+            page.get_by_text("TIMR Studio").first.wait_for()
+            page.get_by_text("/api/videos", exact=True).first.wait_for()
             page.screenshot(path=str(ARTIFACTS / "redoc.png"))
         finally:
             browser.close()

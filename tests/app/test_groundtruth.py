@@ -71,7 +71,7 @@ def test_formats_parse_to_the_same_zero_based_boxes(truth):
 def test_bad_files_are_422_with_the_reason(data, fmt, words):
     with pytest.raises(ApiError) as info:
         groundtruth.parse(data, fmt, N)
-    assert info.value.status_code == 422 and words in str(info.value.detail), info.value.detail
+    assert info.value.status == 422 and words in str(info.value.detail), info.value.detail
 
 
 def test_format_from_the_name():
