@@ -23,6 +23,7 @@ from __future__ import annotations
 import csv
 import io
 import json
+import logging
 import math
 import os
 import tempfile
@@ -32,11 +33,12 @@ from typing import Literal
 
 import numpy as np
 
-from app.debugger.model import GROUNDTRUTH_FILE, load_groundtruth, save_groundtruth
 from app.errors import ApiError
 from tracker_core.datasets import SequenceError, read_boxes
 from tracker_core.metrics import score_sequence
 
+log = logging.getLogger(__name__)
+GROUNDTRUTH_FILE = "groundtruth.txt"  # beside a library video: 0-based x,y,w,h per frame
 GtFormat = Literal["otb", "got10k", "csv", "json"]
 FORMATS: tuple[GtFormat, ...] = ("otb", "got10k", "csv", "json")
 MAX_BYTES = 16 * 1024 * 1024
@@ -193,6 +195,37 @@ def apply_pending(folder: Path, n_frames: int) -> None:
             boxes = parse(path.read_bytes(), fmt, n_frames)
             save_groundtruth(folder, boxes)
             path.unlink()
+
+
+def load_groundtruth(video_dir: Path, n_frames: int) -> np.ndarray | None:
+    """``(n_frames, 4)`` 0-based xywh from ``groundtruth.txt`` beside the video (NaN rows
+    where absent), or None when the video has none. Lines: ``x,y,w,h`` (commas, tabs or
+    spaces); ``nan`` or a short file for frames without a box."""
+    path = video_dir / GROUNDTRUTH_FILE
+    if not path.is_file():
+        return None
+    out = np.full((n_frames, 4), np.nan)
+    try:
+        lines = path.read_text(encoding="utf-8").splitlines()
+    except (OSError, UnicodeDecodeError) as exc:
+        log.warning("%s: unreadable ground truth (%s)", path, exc)
+        return None
+    for i, line in enumerate(lines[:n_frames]):
+        parts = line.replace(",", " ").replace("\t", " ").split()
+        if len(parts) != 4:
+            continue
+        try:
+            out[i] = [float(p) for p in parts]
+        except ValueError:
+            continue
+    return out if np.isfinite(out).all(axis=1).any() else None
+
+
+def save_groundtruth(video_dir: Path, boxes_xywh: np.ndarray) -> Path:
+    """Write ``groundtruth.txt`` (0-based ``x,y,w,h`` per frame) beside a library video."""
+    path = video_dir / GROUNDTRUTH_FILE
+    np.savetxt(path, np.asarray(boxes_xywh, dtype=np.float64).reshape(-1, 4), delimiter=",")
+    return path
 
 
 def store(folder: Path, boxes: np.ndarray) -> None:

@@ -24,10 +24,10 @@ from fastapi_offline import FastAPIOffline
 from app import __version__
 from app.db import Store, VideoRecord
 from app.debugger import proxy as debugger_proxy
-from app.debugger.model import save_groundtruth
 from app.deps import Services
 from app.errors import install_handlers
 from app.events import EventHub
+from app.groundtruth import save_groundtruth
 from app.ingest import Ingest
 from app.jobs import RunManager
 from app.media import FrameServer, open_video_checked
@@ -147,7 +147,8 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         runs=RunManager(store, data, hub, settings),
         ingest=Ingest(store, data, frames, settings),
     )
-    app = FastAPIOffline(  # /docs and /redoc with their assets served from the package
+    app = FastAPIOffline(  # /docs with its assets served from the package
+        redoc_url=None,  # ReDoc's bundle fetches a logo from cdn.redoc.ly: left out
         favicon_url="/favicon.svg",
         static_url="/docs-static",
         swagger_ui_parameters={"validatorUrl": None},  # no call to validator.swagger.io

@@ -22,11 +22,14 @@ from pathlib import Path
 import numpy as np
 
 from app.debugger.geometry import XYWH, cxcywh_to_xywh, iou_xywh
+from app.groundtruth import (  # noqa: F401  (the ground truth file: owned by app.groundtruth)
+    GROUNDTRUTH_FILE,
+    load_groundtruth,
+    save_groundtruth,
+)
 from tracker_core.trace import FrameTrace, TraceHeader
 
 log = logging.getLogger(__name__)
-
-GROUNDTRUTH_FILE = "groundtruth.txt"  # beside a library video: 0-based x,y,w,h per frame
 
 
 class LiveTrace:
@@ -264,34 +267,3 @@ def _esc(text: str) -> str:
 
 
 # --------------------------------------------------------------------------- ground truth
-
-
-def load_groundtruth(video_dir: Path, n_frames: int) -> np.ndarray | None:
-    """``(n_frames, 4)`` 0-based xywh from ``groundtruth.txt`` beside the video (NaN rows
-    where absent), or None when the video has none. Lines: ``x,y,w,h`` (commas, tabs or
-    spaces); ``nan`` or a short file for frames without a box."""
-    path = video_dir / GROUNDTRUTH_FILE
-    if not path.is_file():
-        return None
-    out = np.full((n_frames, 4), np.nan)
-    try:
-        lines = path.read_text(encoding="utf-8").splitlines()
-    except (OSError, UnicodeDecodeError) as exc:
-        log.warning("%s: unreadable ground truth (%s)", path, exc)
-        return None
-    for i, line in enumerate(lines[:n_frames]):
-        parts = line.replace(",", " ").replace("\t", " ").split()
-        if len(parts) != 4:
-            continue
-        try:
-            out[i] = [float(p) for p in parts]
-        except ValueError:
-            continue
-    return out if np.isfinite(out).all(axis=1).any() else None
-
-
-def save_groundtruth(video_dir: Path, boxes_xywh: np.ndarray) -> Path:
-    """Write ``groundtruth.txt`` (0-based ``x,y,w,h`` per frame) beside a library video."""
-    path = video_dir / GROUNDTRUTH_FILE
-    np.savetxt(path, np.asarray(boxes_xywh, dtype=np.float64).reshape(-1, 4), delimiter=",")
-    return path

@@ -108,7 +108,7 @@ def logout(request: Request) -> Response:
     return response
 
 
-@router.get("/api/session", tags=["health"])
+@router.get("/api/session")
 def session_info(request: Request) -> JSONResponse:
     """``{"mode": "token"|"loopback", "cookie": bool}``: whether this browser holds a
     session cookie (the landing page shows "Log out" then)."""

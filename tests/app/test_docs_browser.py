@@ -1,4 +1,4 @@
-"""``/docs`` (Swagger UI) and ``/redoc`` work offline: their assets come from the
+"""``/docs`` (Swagger UI) works offline: their assets come from the
 ``fastapi-offline`` package through our origin. Headless Chromium with every request off
 the origin aborted (as without internet) must still render the API, and no request may
 leave the origin. Screenshot: ``out/test-artifacts/docs.png``."""
@@ -43,10 +43,6 @@ def test_docs_render_with_no_request_off_the_origin(tmp_path):
             page.get_by_text("POST").first.wait_for()
             ARTIFACTS.mkdir(parents=True, exist_ok=True)
             page.screenshot(path=str(ARTIFACTS / "docs.png"))
-            page.goto(base + "/redoc", wait_until="commit")
-            page.get_by_text("TIMR Studio").first.wait_for()
-            page.get_by_text("/api/videos", exact=True).first.wait_for()
-            page.screenshot(path=str(ARTIFACTS / "redoc.png"))
         finally:
             browser.close()
     assert not foreign, f"requests left the origin: {foreign}"
