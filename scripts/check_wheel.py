@@ -143,6 +143,10 @@ def check_server(bin_dir: Path, work: Path, env: dict[str, str]) -> None:
         script, _ = fetch(f"{base}/static/app.js")
         check(len(script) > 1000, f"GET /static/app.js ({len(script)} bytes)")
         videos = json.loads(fetch(f"{base}/api/videos")[0])
+        deadline = time.monotonic() + START_TIMEOUT
+        while videos and videos[0].get("state") == "processing" and time.monotonic() < deadline:
+            time.sleep(1.0)  # decoded in the background
+            videos = json.loads(fetch(f"{base}/api/videos")[0])
         check(
             len(videos) >= 1,
             f"the demo video is in the library ({videos[0]['width']}x{videos[0]['height']})",
