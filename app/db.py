@@ -175,7 +175,8 @@ CREATE TABLE IF NOT EXISTS annotation_workflows (
     seed INTEGER NOT NULL,
     weights TEXT NOT NULL,
     revision INTEGER NOT NULL DEFAULT 0,
-    created_at REAL NOT NULL
+    created_at REAL NOT NULL,
+    method TEXT NOT NULL DEFAULT 'track' CHECK (method IN ('track', 'interpolate'))
 );
 CREATE TABLE IF NOT EXISTS annotation_segments (
     id TEXT PRIMARY KEY,
@@ -219,6 +220,7 @@ class WorkflowRecord:
     weights: str
     revision: int
     created_at: float
+    method: Literal["track", "interpolate"] = "track"  # of segments no earlier one covered
 
 
 @dataclass(frozen=True, slots=True)
@@ -277,9 +279,17 @@ class AnnotationStoreMixin:
         with self._tx() as c:
             c.execute(
                 "INSERT OR REPLACE INTO annotation_workflows "
-                "(video_id, tracker, seed, weights, revision, created_at) "
-                "VALUES (?, ?, ?, ?, ?, ?)",
-                (wf.video_id, wf.tracker, wf.seed, wf.weights, wf.revision, wf.created_at),
+                "(video_id, tracker, seed, weights, revision, created_at, method) "
+                "VALUES (?, ?, ?, ?, ?, ?, ?)",
+                (
+                    wf.video_id,
+                    wf.tracker,
+                    wf.seed,
+                    wf.weights,
+                    wf.revision,
+                    wf.created_at,
+                    wf.method,
+                ),
             )
 
     def list_segments(self, video_id: str) -> list[SegmentRecord]:
@@ -334,6 +344,14 @@ class Store(AnnotationStoreMixin):
             for column, sql in _VIDEO_MIGRATIONS.items():
                 if column not in have:
                     self._conn.execute(sql)
+            cols = {
+                r["name"] for r in self._conn.execute("PRAGMA table_info(annotation_workflows)")
+            }
+            if "method" not in cols:  # a database from before the column
+                self._conn.execute(
+                    "ALTER TABLE annotation_workflows ADD COLUMN method TEXT NOT NULL "
+                    "DEFAULT 'track'"
+                )
             self._conn.execute(f"PRAGMA user_version={SCHEMA_VERSION}")
 
     def close(self) -> None:

@@ -214,6 +214,11 @@ class WorkflowIn(_Strict):
     tracker: TrackerName | None = None
     seed: Seed | None = None
     weights: Annotated[str, Field(max_length=64)] | None = None
+    method: Literal["track", "interpolate"] | None = Field(
+        None,
+        description="for segments no earlier segment covered (a split segment keeps the "
+        "method of the one it came from)",
+    )
 
 
 class WorkflowOut(BaseModel):
@@ -221,6 +226,7 @@ class WorkflowOut(BaseModel):
     tracker: TrackerName
     seed: int
     weights: str
+    method: Literal["track", "interpolate"]
     revision: int
 
 

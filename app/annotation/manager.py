@@ -69,8 +69,10 @@ def ensure_workflow(
     tracker: Tracker | None = None,
     seed: int | None = None,
     weights: str | None = None,
+    method: Method | None = None,
 ) -> WorkflowRecord:
-    """The video's workflow row, created (TIMR MT, seed 0, default weights) or updated."""
+    """The video's workflow row, created (TIMR MT, seed 0, default weights, ``track``) or
+    updated."""
     from app.routers.runs import _weights  # the runs router checks weight names
 
     wf = services.store.get_workflow(video.id)
@@ -81,6 +83,7 @@ def ensure_workflow(
         tracker=tracker or wf.tracker,
         seed=wf.seed if seed is None else seed,
         weights=wf.weights if weights is None else _weights(services, weights),
+        method=method or wf.method,
     )
     if changed != wf or services.store.get_workflow(video.id) is None:
         services.store.put_workflow(changed)
@@ -139,7 +142,7 @@ def sync(services: Services, video: VideoRecord, wf: WorkflowRecord) -> list[Seg
             continue
         mid = (a + b) / 2
         parent = next((s for s in gone if s.start_frame < mid < s.end_frame), None)
-        method: Method = parent.method if parent is not None else "track"
+        method: Method = parent.method if parent is not None else wf.method
         tracker: Tracker = parent.tracker if parent is not None else wf.tracker
         seg = SegmentRecord(
             new_id(), video.id, a, b, box_a, box_b, method, tracker, None, None, time.time()

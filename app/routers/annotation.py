@@ -48,6 +48,7 @@ def _workflow_out(wf: WorkflowRecord) -> WorkflowOut:
         tracker=wf.tracker,
         seed=wf.seed,
         weights=wf.weights,
+        method=wf.method,
         revision=wf.revision,
     )
 
@@ -109,7 +110,7 @@ async def put_workflow(video_id: VideoId, body: WorkflowIn, services: ServicesDe
     new segments use (existing segments keep theirs: ``PATCH .../segments/{id}``)."""
     video = require_video(services, video_id)
     with services.annotation.editing(video.id):
-        wf = m.ensure_workflow(services, video, body.tracker, body.seed, body.weights)
+        wf = m.ensure_workflow(services, video, body.tracker, body.seed, body.weights, body.method)
         m.sync(services, video, wf)  # keyframes stored before the workflow existed
     return _workflow_out(wf)
 

@@ -1,0 +1,584 @@
+"""Annotation effort: how many corrections a simulated annotator needs for a full, correct
+track, driving a real TIMR Studio server over its REST API only.
+
+    .venv/bin/python bench/annotation_effort.py --root DIR [--root DIR ...]
+        [--workflows forward,segments,interpolate,csrt,review] [--seeds N]
+        [--sequences A,B] [--url URL] [--fast-tracker] [--json OUT]
+
+Sequences with ground truth are found under each ``--root`` (any layout
+:func:`tracker_core.datasets.find_sequences` reads: OTB, GOT-10k, ...). Each is uploaded as
+a zip of its frames (the files as they are, stored). Unless ``--url`` is given the script
+starts its own server (a subprocess, ``python -m uvicorn``-like, on a free loopback port,
+one torch thread, one worker, its own temporary data dir) and stops it at the end.
+
+The annotator, per sequence: it starts from the first frame's ground-truth box (counted as
+one correction, as in the calibration the issue quotes); then, repeatedly, it reads the
+merged track (``GET /api/videos/{id}/track``), finds the first frame with ground truth
+whose box has IoU < 0.5 with it (a frame with no box counts as wrong), and corrects that
+frame with the ground-truth box (one correction), until every frame with ground truth has
+IoU >= 0.5. It watches the live track, as a person would: it corrects as soon as that
+first wrong frame is *final* (every segment before it done, and the only pass still
+running, the forward pass towards the end, already past it: later frames cannot change
+it), so the count is the same as if it waited for every run to end, but the tracker does
+not run to the end of the video after each correction. Workflows:
+
+- ``forward``: today's behaviour: ``POST /api/runs`` from the first box, then
+  ``POST /api/runs/{id}/correct`` (a new run forward from the corrected frame);
+- ``segments``: the keyframe workflow (``POST /api/videos/{id}/keyframes``, TIMR MT):
+  each keyframe re-tracks its neighbouring segments forward and backward, merged;
+- ``interpolate``: the same keyframes, every segment linearly interpolated (no tracker);
+- ``csrt``: the ``segments`` loop with OpenCV's CSRT as the tracker;
+- ``review``: the ``segments`` workflow, but the annotator only looks at the review list
+  (``GET /api/videos/{id}/review``): it inspects the top item, corrects it if its IoU is
+  < 0.5 and accepts it otherwise (``.../review/{frame}/accept``: a keyframe), until the
+  list is empty or it has inspected ``--review-budget`` frames per 100; reported: the
+  frames inspected, the corrections, and the frames still wrong (IoU < 0.5) at the end,
+  i.e. missed.
+
+``interpolate`` and ``csrt`` are deterministic and run once (seed 0); the TIMR workflows
+run once per seed. Results are written to ``--json`` after every sequence (a partial run
+keeps what it finished; ``--resume`` skips what the file already holds)::
+
+    {"workflows": {NAME: {"corrections_per_100": x, "corrections": n, "frames": n,
+     "seconds": s, "frames_tracked": n, "sequences": {SEQ: {...}}}}, ...}
+
+``corrections`` per workflow is the sum over sequences of the mean over seeds;
+``frames`` the frames with ground truth; ``frames_tracked`` the frames the tracker
+processed (each pass counts its frames; interpolation tracks none).
+"""
+
+from __future__ import annotations
+
+import argparse
+import io
+import json
+import math
+import os
+import socket
+import statistics
+import subprocess
+import sys
+import tempfile
+import time
+import zipfile
+from collections.abc import Iterator
+from contextlib import contextmanager, suppress
+from pathlib import Path
+from typing import Any
+
+import httpx
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+from tracker_core.datasets import ImageFolderFrames, Sequence, find_sequences  # noqa: E402
+
+WORKFLOWS = ("forward", "segments", "interpolate", "csrt", "review")
+DETERMINISTIC = ("interpolate", "csrt")
+IOU_OK = 0.5
+
+# The tests' fast tracker settings (tests/clips.py FAST), for --fast-tracker.
+FAST_PARAMS = {
+    "init_positives": 20,
+    "init_negatives": 50,
+    "init_transform_pool": 81,
+    "init_transform_batch": 81,
+    "init_iterations": 2,
+    "n_candidates": 16,
+    "update_iterations": 1,
+    "max_iter": 3,
+    "hard_negative_pool": 32,
+    "hard_negatives": 8,
+    "init_memory_positives": 20,
+    "init_memory_negatives": 50,
+    "frame_negatives": 5,
+    "confidence_batch": 16,
+    "transform_batch": 27,
+}
+
+_SERVER = """
+import json, sys
+from pathlib import Path
+import uvicorn
+from app.main import create_app
+from app.settings import Settings
+from tracker_core.params import TrackerParams
+cfg = json.loads(sys.argv[1])
+params = cfg.pop("tracker_params")
+settings = Settings(
+    data_dir=Path(cfg.pop("data_dir")),
+    tracker_params=TrackerParams(**params) if params else None,
+    **cfg,
+)
+uvicorn.run(create_app(settings), host="127.0.0.1", port=settings.port, log_level="warning")
+"""
+
+
+# --------------------------------------------------------------------------- server
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
+
+
+@contextmanager
+def own_server(fast: bool, log_path: Path | None = None) -> Iterator[str]:
+    """A fresh server in a subprocess (its own data dir); yields its base URL."""
+    with tempfile.TemporaryDirectory(prefix="timr-effort-") as tmp:
+        port = _free_port()
+        cfg = {
+            "data_dir": tmp,
+            "port": port,
+            "tracker_params": FAST_PARAMS if fast else None,
+            "torch_threads": 1,
+            "concurrency": 1,
+            "seed_demo": False,
+            "viser_port": 0,
+            "max_upload_bytes": 2000 * 1024 * 1024,
+        }
+        env = {**os.environ, "OMP_NUM_THREADS": "1", "TIMR_VISER_PORT": "0"}
+        log = open(log_path or os.devnull, "w")  # noqa: SIM115  (closed below)
+        proc = subprocess.Popen(
+            [sys.executable, "-c", _SERVER, json.dumps(cfg)],
+            cwd=ROOT,
+            env=env,
+            stdout=log,
+            stderr=subprocess.STDOUT,
+        )
+        url = f"http://127.0.0.1:{port}"
+        try:
+            deadline = time.monotonic() + 120
+            while True:
+                if proc.poll() is not None:
+                    raise RuntimeError(f"the server exited ({proc.returncode}); see {log_path}")
+                try:
+                    if httpx.get(f"{url}/api/health", timeout=2).status_code == 200:
+                        break
+                except httpx.HTTPError:
+                    pass
+                if time.monotonic() > deadline:
+                    raise RuntimeError("the server did not start in 120 s")
+                time.sleep(0.2)
+            yield url
+        finally:
+            proc.terminate()
+            try:
+                proc.wait(60)
+            except subprocess.TimeoutExpired:
+                proc.kill()
+                proc.wait()
+            log.close()
+
+
+# --------------------------------------------------------------------------- helpers
+
+
+def iou(a: Any, b: Any) -> float:
+    ax, ay, aw, ah = (float(v) for v in a)
+    bx, by, bw, bh = (float(v) for v in b)
+    iw = min(ax + aw, bx + bw) - max(ax, bx)
+    ih = min(ay + ah, by + bh) - max(ay, by)
+    if iw <= 0 or ih <= 0:
+        return 0.0
+    inter = iw * ih
+    return inter / (aw * ah + bw * bh - inter)
+
+
+def valid_gt(gt: np.ndarray) -> list[int]:
+    """Frames whose ground truth is a real box (finite, positive size)."""
+    ok = np.isfinite(gt).all(axis=1) & (np.nan_to_num(gt[:, 2]) > 0) & (np.nan_to_num(gt[:, 3]) > 0)
+    return [int(i) for i in np.flatnonzero(ok)]
+
+
+def sequence_zip(seq: Sequence) -> bytes:
+    """The sequence's frames as a zip (image files stored as they are; in-memory frames
+    as PNG)."""
+    buf = io.BytesIO()
+    with zipfile.ZipFile(buf, "w", zipfile.ZIP_STORED) as zf:
+        if isinstance(seq.source, ImageFolderFrames):
+            for i, path in enumerate(seq.source.paths[: len(seq)]):
+                zf.write(path, f"{i:06d}{path.suffix.lower()}")
+        else:
+            import cv2
+
+            for i in range(len(seq)):
+                ok, png = cv2.imencode(".png", cv2.cvtColor(seq.frame(i), cv2.COLOR_RGB2BGR))
+                assert ok
+                zf.writestr(f"{i:06d}.png", png.tobytes())
+    return buf.getvalue()
+
+
+class Api:
+    def __init__(self, url: str, token: str | None = None) -> None:
+        headers = {"Authorization": f"Bearer {token}"} if token else {}
+        self.c = httpx.Client(base_url=url, timeout=600, headers=headers)
+
+    def call(self, method: str, path: str, **kw: Any) -> Any:
+        r = self.c.request(method, path, **kw)
+        if r.status_code >= 400:
+            raise RuntimeError(f"{method} {path}: {r.status_code} {r.text[:300]}")
+        return r.json() if r.content and "json" in r.headers.get("content-type", "") else None
+
+    def track(self, video_id: str) -> dict[int, list[float]]:
+        body = self.call("GET", f"/api/videos/{video_id}/track", params={"format": "json"})
+        return {e["frame"]: e["box"] for e in body["track"]}
+
+    def wait_run(self, run_id: str) -> dict[str, Any]:
+        while True:
+            run = self.call("GET", f"/api/runs/{run_id}")
+            if run["status"] not in ("queued", "running"):
+                if run["status"] != "done":
+                    raise RuntimeError(f"run {run_id} ended {run['status']}: {run['error']}")
+                return run
+            time.sleep(0.1)
+
+    def wait_stopped(self, run_id: str) -> int:
+        """Wait until a cancelled run has stopped; its frames_done."""
+        while True:
+            run = self.call("GET", f"/api/runs/{run_id}")
+            if run["status"] not in ("queued", "running"):
+                return int(run["frames_done"])
+            time.sleep(0.05)
+
+    def wait_segments(self, video_id: str) -> dict[str, Any]:
+        while True:
+            body = self.call("GET", f"/api/videos/{video_id}/segments")
+            if not body["busy"]:
+                bad = [s for s in body["segments"] if s["state"] not in ("done", "interpolated")]
+                if bad:
+                    raise RuntimeError(f"segments ended {[s['state'] for s in bad]}")
+                return body
+            time.sleep(0.1)
+
+
+def first_wrong(track: dict[int, list[float]], gt: np.ndarray, frames: list[int]) -> int | None:
+    for f in frames:
+        box = track.get(f)
+        if box is None or iou(box, gt[f]) < IOU_OK:
+            return f
+    return None
+
+
+def watch_forward(
+    api: Api, vid: str, run_id: str, gt: np.ndarray, frames: list[int]
+) -> tuple[int | None, dict[str, Any]]:
+    """Watch the newest run like an annotator watching the live track: as soon as the first
+    wrong frame is one the run has already traced (or lies before it), it is final, since
+    later frames cannot change it; -> (that frame or None when all is right, the run)."""
+    while True:
+        run = api.call("GET", f"/api/runs/{run_id}")
+        finished = run["status"] not in ("queued", "running")
+        if finished and run["status"] != "done":
+            raise RuntimeError(f"run {run_id} ended {run['status']}: {run['error']}")
+        f = first_wrong(api.track(vid), gt, frames)
+        if finished:
+            return f, run
+        last = run["last_frame"]
+        if f is not None and (f < run["start_frame"] or (last is not None and f <= last)):
+            return f, run
+        time.sleep(0.2)
+
+
+def watch_segments(api: Api, vid: str, gt: np.ndarray, frames: list[int]) -> tuple[int | None, int]:
+    """The same for the segment workflow: once every segment but the tail (forward only)
+    is done, a wrong frame before the tail's traced end is final. -> (the first wrong frame
+    or None, the tail frames that will not be tracked because of the correction)."""
+    while True:
+        body = api.call("GET", f"/api/videos/{vid}/segments")
+        segs = body["segments"]
+        bad = [s for s in segs if s["state"] in ("failed", "cancelled", "interrupted")]
+        if bad:
+            raise RuntimeError(f"segments ended {[s['state'] for s in bad]}")
+        if not body["busy"]:
+            return first_wrong(api.track(vid), gt, frames), 0
+        busy = [s for s in segs if s["state"] in ("queued", "running")]
+        tail = busy[0] if len(busy) == 1 and busy[0]["backward_run"] is None else None
+        if tail is not None:
+            run = api.call("GET", f"/api/runs/{tail['forward_run']}")
+            last = run["last_frame"]
+            f = first_wrong(api.track(vid), gt, frames)
+            if f is not None and (f <= tail["start_frame"] or (last is not None and f <= last)):
+                # the correction replaces the tail: its frames beyond f will not be tracked
+                # (the worker stops it at its next frame)
+                return f, max(0, tail["frames_total"] - run["frames_done"] - 1)
+        time.sleep(0.2)
+
+
+def wrong_frames(track: dict[int, list[float]], gt: np.ndarray, frames: list[int]) -> list[int]:
+    return [f for f in frames if (b := track.get(f)) is None or iou(b, gt[f]) < IOU_OK]
+
+
+# --------------------------------------------------------------------------- the annotator
+
+
+def annotate(api: Api, seq: Sequence, workflow: str, seed: int, review_budget: float) -> dict:
+    """One simulated annotation of ``seq``; the numbers of it."""
+    gt = np.asarray(seq.groundtruth, dtype=np.float64)
+    frames = valid_gt(gt)
+    t0 = time.perf_counter()
+    video = api.call(
+        "POST",
+        "/api/videos",
+        files={"file": (f"{seq.name}.zip", sequence_zip(seq))},
+        data={"name": f"{seq.name} ({workflow}, seed {seed})"},
+    )
+    vid = video["id"]
+    t_upload = time.perf_counter() - t0
+    first = frames[0]
+    corrections, tracked, inspected = 1, 0, 0
+    box0 = [float(v) for v in gt[first]]
+    try:
+        if workflow == "forward":
+            run = api.call(
+                "POST",
+                "/api/runs",
+                json={"video_id": vid, "box": box0, "start_frame": first, "seed": seed},
+            )
+            while True:
+                f, run_now = watch_forward(api, vid, run["id"], gt, frames)
+                tracked += run_now["frames_done"]
+                if f is None:
+                    break
+                if run_now["status"] in ("queued", "running"):
+                    api.call("POST", f"/api/runs/{run['id']}/cancel")
+                    tracked += api.wait_stopped(run["id"]) - run_now["frames_done"]
+                run = api.call(
+                    "POST",
+                    f"/api/runs/{run['id']}/correct",
+                    json={"frame": f, "box": [float(v) for v in gt[f]]},
+                )
+                corrections += 1
+        else:
+            tracker = "csrt" if workflow == "csrt" else "timr-mt"
+            method = "interpolate" if workflow == "interpolate" else "track"
+            api.call(
+                "PUT",
+                f"/api/videos/{vid}/workflow",
+                json={"tracker": tracker, "seed": seed, "method": method},
+            )
+
+            def keyframe(f: int, box: list[float], wait: bool = True) -> None:
+                nonlocal tracked
+                edit = api.call(
+                    "POST", f"/api/videos/{vid}/keyframes", json={"frame": f, "box": box}
+                )
+                tracked += sum(s["frames_total"] for s in edit["retracked"])
+                if wait:
+                    api.wait_segments(vid)
+
+            keyframe(first, box0, wait=workflow == "review")
+            if workflow == "review":
+                budget = max(1, math.ceil(review_budget * len(frames) / 100))
+                while inspected < budget:
+                    items = api.call("GET", f"/api/videos/{vid}/review", params={"limit": 1})[
+                        "items"
+                    ]
+                    if not items:
+                        break
+                    item = items[0]
+                    f = item["frame"]
+                    inspected += 1
+                    if f in frames and iou(item["box"], gt[f]) < IOU_OK:
+                        keyframe(f, [float(v) for v in gt[f]])
+                        corrections += 1
+                    else:
+                        edit = api.call("POST", f"/api/videos/{vid}/review/{f}/accept")
+                        tracked += sum(s["frames_total"] for s in edit["retracked"])
+                        api.wait_segments(vid)
+            else:
+                while True:
+                    f, unfinished = watch_segments(api, vid, gt, frames)
+                    tracked -= unfinished  # passes cut short by the correction
+                    if f is None:
+                        break
+                    keyframe(f, [float(v) for v in gt[f]], wait=False)
+                    corrections += 1
+        track = api.track(vid)
+        wrong = wrong_frames(track, gt, frames)
+    finally:
+        with suppress(RuntimeError):
+            api.call("DELETE", f"/api/videos/{vid}")
+    seconds = time.perf_counter() - t0
+    out = {
+        "seed": seed,
+        "corrections": corrections,
+        "corrections_per_100": round(100.0 * corrections / len(frames), 3),
+        "frames": len(frames),
+        "frames_tracked": tracked,
+        "seconds": round(seconds, 2),
+        "upload_seconds": round(t_upload, 2),
+        "complete": not wrong,
+    }
+    if workflow == "review":
+        out["inspected"] = inspected
+        out["missed_frames"] = len(wrong)
+        out["first_missed"] = wrong[0] if wrong else None
+    return out
+
+
+# --------------------------------------------------------------------------- the report
+
+
+def summarise(results: dict[str, dict[str, Any]]) -> dict[str, Any]:
+    out: dict[str, Any] = {}
+    for wf, seqs in results.items():
+        total_c = total_f = tracked = 0.0
+        seconds = 0.0
+        for entry in seqs.values():
+            runs = entry["runs"]
+            entry["corrections_mean"] = statistics.mean(r["corrections"] for r in runs)
+            entry["corrections_per_100"] = round(
+                100 * entry["corrections_mean"] / entry["frames"], 3
+            )
+            if len(runs) > 1:
+                entry["corrections_stdev"] = round(
+                    statistics.stdev(r["corrections"] for r in runs), 3
+                )
+            if wf == "review":
+                entry["inspected_mean"] = statistics.mean(r["inspected"] for r in runs)
+                entry["missed_frames_mean"] = statistics.mean(r["missed_frames"] for r in runs)
+            total_c += entry["corrections_mean"]
+            total_f += entry["frames"]
+            tracked += statistics.mean(r["frames_tracked"] for r in runs)
+            seconds += sum(r["seconds"] for r in runs)
+        out[wf] = {
+            "corrections_per_100": round(100 * total_c / total_f, 3) if total_f else None,
+            "corrections": round(total_c, 3),
+            "frames": int(total_f),
+            "seconds": round(seconds, 1),
+            "frames_tracked": int(tracked),
+            "sequences": seqs,
+        }
+        if wf == "review":
+            out[wf]["inspected"] = sum(e["inspected_mean"] for e in seqs.values())
+            out[wf]["missed_frames"] = sum(e["missed_frames_mean"] for e in seqs.values())
+    return out
+
+
+def _git_commit() -> str | None:
+    try:
+        return subprocess.run(
+            ["git", "rev-parse", "HEAD"], cwd=ROOT, capture_output=True, text=True, check=True
+        ).stdout.strip()
+    except (OSError, subprocess.CalledProcessError):
+        return None
+
+
+def print_table(summary: dict[str, Any]) -> None:
+    names = sorted({s for wf in summary.values() for s in wf["sequences"]})
+    wfs = list(summary)
+    print(f"{'sequence':<14}{'frames':>7}" + "".join(f"{w:>13}" for w in wfs))
+    for name in names:
+        frames = next(
+            wf["sequences"][name]["frames"] for wf in summary.values() if name in wf["sequences"]
+        )
+        cells = []
+        for w in wfs:
+            e = summary[w]["sequences"].get(name)
+            cells.append(f"{e['corrections_per_100']:>13.2f}" if e else f"{'-':>13}")
+        print(f"{name:<14}{frames:>7}" + "".join(cells))
+    print(
+        f"{'all (per 100)':<14}{'':>7}"
+        + "".join(f"{summary[w]['corrections_per_100']:>13.2f}" for w in wfs)
+    )
+    for w in wfs:
+        s = summary[w]
+        extra = ""
+        if w == "review":
+            extra = f", inspected {s['inspected']:.1f}, missed frames {s['missed_frames']:.1f}"
+        print(
+            f"  {w}: {s['corrections']:.1f} corrections / {s['frames']} frames, "
+            f"{s['frames_tracked']} frames tracked, {s['seconds']:.0f} s{extra}"
+        )
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    p.add_argument("--root", action="append", required=True, type=Path)
+    p.add_argument("--workflows", default=",".join(WORKFLOWS))
+    p.add_argument("--seeds", type=int, default=1, help="seeds 0..N-1 for the TIMR workflows")
+    p.add_argument("--sequences", default=None, help="only these (comma-separated names)")
+    p.add_argument("--url", default=None, help="a running server (default: start one)")
+    p.add_argument("--token", default=None)
+    p.add_argument("--fast-tracker", action="store_true", help="the tests' fast TIMR settings")
+    p.add_argument("--review-budget", type=float, default=10.0, help="inspections per 100 frames")
+    p.add_argument("--json", type=Path, default=None)
+    p.add_argument("--resume", action="store_true", help="skip what --json already holds")
+    p.add_argument("--server-log", type=Path, default=None)
+    args = p.parse_args(argv)
+    workflows = [w.strip() for w in args.workflows.split(",") if w.strip()]
+    unknown = sorted(set(workflows) - set(WORKFLOWS))
+    if unknown:
+        p.error(f"unknown workflows {unknown}; known: {', '.join(WORKFLOWS)}")
+    seqs: list[Sequence] = []
+    for root in args.root:
+        seqs += [s for s in find_sequences(root) if valid_gt(np.asarray(s.groundtruth))]
+    if args.sequences:
+        wanted = set(args.sequences.split(","))
+        seqs = [s for s in seqs if s.name in wanted]
+    if not seqs:
+        p.error("no sequences with ground truth under the roots")
+    results: dict[str, dict[str, Any]] = {}
+    if args.resume and args.json and args.json.is_file():
+        old = json.loads(args.json.read_text())
+        for wf, body in old.get("workflows", {}).items():
+            results[wf] = body["sequences"]
+    meta = {
+        "commit": _git_commit(),
+        "tracker": "fast (tests/clips.py FAST)" if args.fast_tracker else "thesis parameters",
+        "iou_threshold": IOU_OK,
+        "review_budget_per_100": args.review_budget,
+        "first_box_counts": True,
+        "not_run": [],
+    }
+
+    def save() -> None:
+        summary = summarise(results)
+        if args.json:
+            args.json.parent.mkdir(parents=True, exist_ok=True)
+            args.json.write_text(json.dumps({"workflows": summary, **meta}, indent=1))
+
+    @contextmanager
+    def server() -> Iterator[str]:
+        if args.url:
+            yield args.url
+        else:
+            with own_server(args.fast_tracker, args.server_log) as url:
+                yield url
+
+    with server() as url:
+        api = Api(url, args.token)
+        for seq in seqs:
+            for wf in workflows:
+                seeds = [0] if wf in DETERMINISTIC else list(range(args.seeds))
+                entry = results.setdefault(wf, {}).setdefault(
+                    seq.name, {"frames": len(valid_gt(np.asarray(seq.groundtruth))), "runs": []}
+                )
+                for seed in seeds:
+                    if any(r["seed"] == seed for r in entry["runs"]):
+                        continue
+                    r = annotate(api, seq, wf, seed, args.review_budget)
+                    entry["runs"].append(r)
+                    print(
+                        f"{seq.name} {wf} seed {seed}: {r['corrections']} corrections "
+                        f"({r['corrections_per_100']:.2f}/100), {r['frames_tracked']} frames "
+                        f"tracked, {r['seconds']:.0f} s"
+                        + (
+                            f", inspected {r['inspected']}, missed {r['missed_frames']}"
+                            if wf == "review"
+                            else ""
+                        ),
+                        flush=True,
+                    )
+                    save()
+    summary = summarise(results)
+    save()
+    print_table(summary)
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
