@@ -176,7 +176,8 @@ CREATE TABLE IF NOT EXISTS annotation_workflows (
     weights TEXT NOT NULL,
     revision INTEGER NOT NULL DEFAULT 0,
     created_at REAL NOT NULL,
-    method TEXT NOT NULL DEFAULT 'track' CHECK (method IN ('track', 'interpolate'))
+    method TEXT NOT NULL DEFAULT 'track' CHECK (method IN ('track', 'interpolate')),
+    merge TEXT NOT NULL DEFAULT 'crossfade'
 );
 CREATE TABLE IF NOT EXISTS annotation_segments (
     id TEXT PRIMARY KEY,
@@ -195,6 +196,7 @@ CREATE INDEX IF NOT EXISTS segments_by_video ON annotation_segments (video_id, s
 """
 
 Tracker = Literal["timr-mt", "timr-st", "csrt"]
+MergeRule = Literal["crossfade", "nearest", "confidence", "forward"]
 Direction = Literal["forward", "backward"]
 
 
@@ -221,6 +223,7 @@ class WorkflowRecord:
     revision: int
     created_at: float
     method: Literal["track", "interpolate"] = "track"  # of segments no earlier one covered
+    merge: MergeRule = "crossfade"  # how forward and backward passes combine
 
 
 @dataclass(frozen=True, slots=True)
@@ -279,8 +282,8 @@ class AnnotationStoreMixin:
         with self._tx() as c:
             c.execute(
                 "INSERT OR REPLACE INTO annotation_workflows "
-                "(video_id, tracker, seed, weights, revision, created_at, method) "
-                "VALUES (?, ?, ?, ?, ?, ?, ?)",
+                "(video_id, tracker, seed, weights, revision, created_at, method, merge) "
+                "VALUES (?, ?, ?, ?, ?, ?, ?, ?)",
                 (
                     wf.video_id,
                     wf.tracker,
@@ -289,6 +292,7 @@ class AnnotationStoreMixin:
                     wf.revision,
                     wf.created_at,
                     wf.method,
+                    wf.merge,
                 ),
             )
 
@@ -347,11 +351,12 @@ class Store(AnnotationStoreMixin):
             cols = {
                 r["name"] for r in self._conn.execute("PRAGMA table_info(annotation_workflows)")
             }
-            if "method" not in cols:  # a database from before the column
-                self._conn.execute(
-                    "ALTER TABLE annotation_workflows ADD COLUMN method TEXT NOT NULL "
-                    "DEFAULT 'track'"
-                )
+            for col, default in (("method", "track"), ("merge", "crossfade")):
+                if col not in cols:  # a database from before the column
+                    self._conn.execute(
+                        f"ALTER TABLE annotation_workflows ADD COLUMN {col} TEXT NOT NULL "
+                        f"DEFAULT '{default}'"
+                    )
             self._conn.execute(f"PRAGMA user_version={SCHEMA_VERSION}")
 
     def close(self) -> None:

@@ -24,6 +24,7 @@ BoxXYWH = Annotated[
 FrameIndex = Annotated[int, Field(ge=0, le=10_000_000)]
 Seed = Annotated[int, Field(ge=0, le=2**32 - 1)]
 TrackerName = Literal["timr-mt", "timr-st", "csrt"]
+MergeName = Literal["crossfade", "nearest", "confidence", "forward"]
 
 
 class _Strict(BaseModel):
@@ -219,6 +220,11 @@ class WorkflowIn(_Strict):
         description="for segments no earlier segment covered (a split segment keeps the "
         "method of the one it came from)",
     )
+    merge: MergeName | None = Field(
+        None,
+        description="how a segment's forward and backward passes combine: crossfade "
+        "(default; see app.annotation.merge), nearest, confidence, forward",
+    )
 
 
 class WorkflowOut(BaseModel):
@@ -227,6 +233,7 @@ class WorkflowOut(BaseModel):
     seed: int
     weights: str
     method: Literal["track", "interpolate"]
+    merge: MergeName
     revision: int
 
 

@@ -314,7 +314,14 @@ def wrong_frames(track: dict[int, list[float]], gt: np.ndarray, frames: list[int
 # --------------------------------------------------------------------------- the annotator
 
 
-def annotate(api: Api, seq: Sequence, workflow: str, seed: int, review_budget: float) -> dict:
+def annotate(
+    api: Api,
+    seq: Sequence,
+    workflow: str,
+    seed: int,
+    review_budget: float,
+    merge: str = "crossfade",
+) -> dict:
     """One simulated annotation of ``seq``; the numbers of it."""
     gt = np.asarray(seq.groundtruth, dtype=np.float64)
     frames = valid_gt(gt)
@@ -357,7 +364,7 @@ def annotate(api: Api, seq: Sequence, workflow: str, seed: int, review_budget: f
             api.call(
                 "PUT",
                 f"/api/videos/{vid}/workflow",
-                json={"tracker": tracker, "seed": seed, "method": method},
+                json={"tracker": tracker, "seed": seed, "method": method, "merge": merge},
             )
 
             def keyframe(f: int, box: list[float], wait: bool = True) -> None:
@@ -437,7 +444,7 @@ def summarise(results: dict[str, dict[str, Any]]) -> dict[str, Any]:
                 entry["corrections_stdev"] = round(
                     statistics.stdev(r["corrections"] for r in runs), 3
                 )
-            if wf == "review":
+            if wf.startswith("review"):
                 entry["inspected_mean"] = statistics.mean(r["inspected"] for r in runs)
                 entry["missed_frames_mean"] = statistics.mean(r["missed_frames"] for r in runs)
             total_c += entry["corrections_mean"]
@@ -452,7 +459,7 @@ def summarise(results: dict[str, dict[str, Any]]) -> dict[str, Any]:
             "frames_tracked": int(tracked),
             "sequences": seqs,
         }
-        if wf == "review":
+        if wf.startswith("review"):
             out[wf]["inspected"] = sum(e["inspected_mean"] for e in seqs.values())
             out[wf]["missed_frames"] = sum(e["missed_frames_mean"] for e in seqs.values())
     return out
@@ -487,7 +494,7 @@ def print_table(summary: dict[str, Any]) -> None:
     for w in wfs:
         s = summary[w]
         extra = ""
-        if w == "review":
+        if w.startswith("review"):
             extra = f", inspected {s['inspected']:.1f}, missed frames {s['missed_frames']:.1f}"
         print(
             f"  {w}: {s['corrections']:.1f} corrections / {s['frames']} frames, "
@@ -508,6 +515,12 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--json", type=Path, default=None)
     p.add_argument("--resume", action="store_true", help="skip what --json already holds")
     p.add_argument("--server-log", type=Path, default=None)
+    p.add_argument(
+        "--merge",
+        default="crossfade",
+        choices=("crossfade", "nearest", "confidence", "forward"),
+        help="the segment workflows' merge rule (results named WORKFLOW@RULE unless crossfade)",
+    )
     args = p.parse_args(argv)
     workflows = [w.strip() for w in args.workflows.split(",") if w.strip()]
     unknown = sorted(set(workflows) - set(WORKFLOWS))
@@ -554,16 +567,21 @@ def main(argv: list[str] | None = None) -> int:
         for seq in seqs:
             for wf in workflows:
                 seeds = [0] if wf in DETERMINISTIC else list(range(args.seeds))
-                entry = results.setdefault(wf, {}).setdefault(
+                key = (
+                    wf
+                    if args.merge == "crossfade" or wf in ("forward", "interpolate")
+                    else f"{wf}@{args.merge}"
+                )
+                entry = results.setdefault(key, {}).setdefault(
                     seq.name, {"frames": len(valid_gt(np.asarray(seq.groundtruth))), "runs": []}
                 )
                 for seed in seeds:
                     if any(r["seed"] == seed for r in entry["runs"]):
                         continue
-                    r = annotate(api, seq, wf, seed, args.review_budget)
+                    r = annotate(api, seq, wf, seed, args.review_budget, args.merge)
                     entry["runs"].append(r)
                     print(
-                        f"{seq.name} {wf} seed {seed}: {r['corrections']} corrections "
+                        f"{seq.name} {key} seed {seed}: {r['corrections']} corrections "
                         f"({r['corrections_per_100']:.2f}/100), {r['frames_tracked']} frames "
                         f"tracked, {r['seconds']:.0f} s"
                         + (

@@ -32,6 +32,7 @@ from app.annotation.review import ReviewItem, review_list
 from app.annotation.state import AnnotationManager  # noqa: F401  (re-exported)
 from app.db import (
     AnnotationRecord,
+    MergeRule,
     RunRecord,
     SegmentRecord,
     Tracker,
@@ -70,6 +71,7 @@ def ensure_workflow(
     seed: int | None = None,
     weights: str | None = None,
     method: Method | None = None,
+    merge: MergeRule | None = None,
 ) -> WorkflowRecord:
     """The video's workflow row, created (TIMR MT, seed 0, default weights, ``track``) or
     updated."""
@@ -84,6 +86,7 @@ def ensure_workflow(
         seed=wf.seed if seed is None else seed,
         weights=wf.weights if weights is None else _weights(services, weights),
         method=method or wf.method,
+        merge=merge or wf.merge,
     )
     if changed != wf or services.store.get_workflow(video.id) is None:
         services.store.put_workflow(changed)
@@ -320,6 +323,8 @@ class MergedTrack:
 def merged(services: Services, video: VideoRecord) -> MergedTrack:
     """The workflow's merged track: keyframes, then each segment's merge or interpolation."""
     keys = {k.frame: k for k in services.store.list_annotations(video.id)}
+    wf = services.store.get_workflow(video.id)
+    rule: MergeRule = "crossfade" if wf is None else wf.merge
     boxes: dict[int, MergedBox] = {}
     runs: dict[int, str] = {}
     fwd_all: dict[int, PassBox] = {}
@@ -345,7 +350,7 @@ def merged(services: Services, video: VideoRecord) -> MergedTrack:
         }
         fwd_all.update(fwd)
         bwd_all.update(bwd)
-        for f, m in merge_passes(a, b, fwd, bwd).items():
+        for f, m in merge_passes(a, b, fwd, bwd, rule).items():
             boxes[f] = m
             if m.source == "forward" and seg.forward_run:
                 runs[f] = seg.forward_run

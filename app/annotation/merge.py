@@ -18,6 +18,12 @@ keyframe, and a tracker that lost the target usually stays lost.
   distance prior (``1 - t`` forward, ``t`` backward), which puts the switch in the middle
   of the stretch: the nearer keyframe's pass wins.
 
+Other rules, for comparison (``PUT /api/videos/{id}/workflow {"merge": ...}``; the
+benchmark's ``--merge``): ``nearest`` (each frame takes the pass of the nearer keyframe,
+no blending), ``confidence`` (each frame takes the more confident pass; the nearer one
+without confidences) and ``forward`` (the forward pass wherever it exists: what tracking
+only forward from each keyframe would give).
+
 Interpolation (CVAT's): x, y, w, h linear between the two keyframes; after the last
 keyframe the box stays (there is nothing to interpolate towards); before the first one
 there is no box.
@@ -31,6 +37,8 @@ from dataclasses import dataclass
 from typing import Literal
 
 import numpy as np
+
+from app.db import MergeRule
 
 XYWH = tuple[float, float, float, float]
 Source = Literal["user", "forward", "backward", "merged", "interpolated"]
@@ -90,10 +98,16 @@ def _score(p: PassBox, q: PassBox, prior: float) -> float:
 
 
 def merge_passes(
-    a: int, b: int, forward: Mapping[int, PassBox], backward: Mapping[int, PassBox]
+    a: int,
+    b: int,
+    forward: Mapping[int, PassBox],
+    backward: Mapping[int, PassBox],
+    rule: MergeRule = "crossfade",
 ) -> dict[int, MergedBox]:
     """The segment's frames strictly between ``a`` and ``b`` (see the module doc). ``a``
     may be -1 (no keyframe before: backward only) and ``b`` the frame count (forward only)."""
+    if rule != "crossfade":
+        return _pick(a, b, forward, backward, rule)
     out: dict[int, MergedBox] = {}
     stretch: list[int] = []  # consecutive disagreeing frames, pending a switch point
     span = max(1, b - a)
@@ -131,4 +145,36 @@ def merge_passes(
         else:
             stretch.append(f)
     settle()
+    return out
+
+
+def _pick(
+    a: int,
+    b: int,
+    forward: Mapping[int, PassBox],
+    backward: Mapping[int, PassBox],
+    rule: MergeRule,
+) -> dict[int, MergedBox]:
+    """The per-frame choosing rules (no blending)."""
+    out: dict[int, MergedBox] = {}
+    span = max(1, b - a)
+    for f in range(a + 1, b):
+        fw, bw = forward.get(f), backward.get(f)
+        if fw is None or bw is None:
+            if fw is not None:
+                out[f] = MergedBox(fw.box, "forward")
+            elif bw is not None:
+                out[f] = MergedBox(bw.box, "backward")
+            continue
+        take_forward = (f - a) / span <= 0.5
+        if rule == "forward":
+            take_forward = True
+        elif (
+            rule == "confidence"
+            and math.isfinite(fw.confidence)
+            and math.isfinite(bw.confidence)
+            and fw.confidence != bw.confidence
+        ):
+            take_forward = fw.confidence > bw.confidence
+        out[f] = MergedBox(fw.box, "forward") if take_forward else MergedBox(bw.box, "backward")
     return out

@@ -49,6 +49,7 @@ def _workflow_out(wf: WorkflowRecord) -> WorkflowOut:
         seed=wf.seed,
         weights=wf.weights,
         method=wf.method,
+        merge=wf.merge,
         revision=wf.revision,
     )
 
@@ -110,7 +111,9 @@ async def put_workflow(video_id: VideoId, body: WorkflowIn, services: ServicesDe
     new segments use (existing segments keep theirs: ``PATCH .../segments/{id}``)."""
     video = require_video(services, video_id)
     with services.annotation.editing(video.id):
-        wf = m.ensure_workflow(services, video, body.tracker, body.seed, body.weights, body.method)
+        wf = m.ensure_workflow(
+            services, video, body.tracker, body.seed, body.weights, body.method, body.merge
+        )
         m.sync(services, video, wf)  # keyframes stored before the workflow existed
     return _workflow_out(wf)
 

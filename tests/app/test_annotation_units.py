@@ -123,3 +123,22 @@ def test_review_list_ranks_one_item_per_problem():
     clean = {f: MergedBox((float(f), 10.0, 20.0, 20.0), "merged") for f in range(20)}
     ok = {f: _p(float(f), 0.9) for f in range(20)}
     assert review_list(clean, ok, ok, {0}) == []
+
+
+def test_the_comparison_rules_pick_one_pass_per_frame():
+    # forward confident early, backward confident late; they never agree
+    fwd = {f: _p(0.0, 0.9 if f <= 2 else 0.2) for f in range(1, 6)}
+    bwd = {f: _p(100.0, 0.3 if f <= 2 else 0.8) for f in range(1, 6)}
+    near = merge_passes(0, 6, fwd, bwd, "nearest")
+    assert [near[f].source for f in range(1, 6)] == ["forward"] * 3 + ["backward"] * 2
+    conf = merge_passes(0, 6, fwd, bwd, "confidence")
+    assert [conf[f].source for f in range(1, 6)] == ["forward"] * 2 + ["backward"] * 3
+    only = merge_passes(0, 6, fwd, bwd, "forward")
+    assert {e.source for e in only.values()} == {"forward"}
+    # even where the passes agree, no rule but crossfade blends
+    same = {f: _p(1.0) for f in range(1, 6)}
+    assert {e.source for e in merge_passes(0, 6, same, same, "nearest").values()} <= {
+        "forward",
+        "backward",
+    }
+    assert merge_passes(-1, 3, {}, {0: _p(4.0)}, "forward")[0].source == "backward"
