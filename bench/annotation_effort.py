@@ -77,6 +77,7 @@ from tracker_core.datasets import ImageFolderFrames, Sequence, find_sequences  #
 WORKFLOWS = ("forward", "segments", "interpolate", "csrt", "review")
 DETERMINISTIC = ("interpolate", "csrt")
 IOU_OK = 0.5
+POLL = 0.5  # seconds between polls of a live track (each one costs the server a little)
 
 # The tests' fast tracker settings (tests/clips.py FAST), for --fast-tracker.
 FAST_PARAMS = {
@@ -150,7 +151,7 @@ def own_server(fast: bool, log_path: Path | None = None) -> Iterator[str]:
         )
         url = f"http://127.0.0.1:{port}"
         try:
-            deadline = time.monotonic() + 120
+            deadline = time.monotonic() + 600  # a loaded machine starts slowly
             while True:
                 if proc.poll() is not None:
                     raise RuntimeError(f"the server exited ({proc.returncode}); see {log_path}")
@@ -160,8 +161,8 @@ def own_server(fast: bool, log_path: Path | None = None) -> Iterator[str]:
                 except httpx.HTTPError:
                     pass
                 if time.monotonic() > deadline:
-                    raise RuntimeError("the server did not start in 120 s")
-                time.sleep(0.2)
+                    raise RuntimeError("the server did not start in 600 s")
+                time.sleep(POLL)
             yield url
         finally:
             proc.terminate()
@@ -233,7 +234,7 @@ class Api:
                 if run["status"] != "done":
                     raise RuntimeError(f"run {run_id} ended {run['status']}: {run['error']}")
                 return run
-            time.sleep(0.1)
+            time.sleep(POLL)
 
     def wait_stopped(self, run_id: str) -> int:
         """Wait until a cancelled run has stopped; its frames_done."""
@@ -251,7 +252,7 @@ class Api:
                 if bad:
                     raise RuntimeError(f"segments ended {[s['state'] for s in bad]}")
                 return body
-            time.sleep(0.1)
+            time.sleep(POLL)
 
 
 def first_wrong(track: dict[int, list[float]], gt: np.ndarray, frames: list[int]) -> int | None:
@@ -279,7 +280,7 @@ def watch_forward(
         last = run["last_frame"]
         if f is not None and (f < run["start_frame"] or (last is not None and f <= last)):
             return f, run
-        time.sleep(0.2)
+        time.sleep(POLL)
 
 
 def watch_segments(api: Api, vid: str, gt: np.ndarray, frames: list[int]) -> tuple[int | None, int]:
@@ -304,7 +305,7 @@ def watch_segments(api: Api, vid: str, gt: np.ndarray, frames: list[int]) -> tup
                 # the correction replaces the tail: its frames beyond f will not be tracked
                 # (the worker stops it at its next frame)
                 return f, max(0, tail["frames_total"] - run["frames_done"] - 1)
-        time.sleep(0.2)
+        time.sleep(POLL)
 
 
 def wrong_frames(track: dict[int, list[float]], gt: np.ndarray, frames: list[int]) -> list[int]:

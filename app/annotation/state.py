@@ -2,13 +2,24 @@
 
 from __future__ import annotations
 
+import json
+import logging
 import threading
 from collections.abc import Iterator
 from contextlib import contextmanager
+from dataclasses import dataclass
 
 from app.annotation.merge import PassBox
 from app.storage import DataDir
-from app.tracks import read_run_trace
+
+log = logging.getLogger(__name__)
+
+
+@dataclass(frozen=True, slots=True)
+class _Parsed:
+    inode: int
+    offset: int  # bytes of the trace parsed so far (complete lines)
+    boxes: dict[int, PassBox]
 
 
 class AnnotationManager:
@@ -17,7 +28,7 @@ class AnnotationManager:
     def __init__(self) -> None:
         self._locks: dict[str, threading.RLock] = {}
         self._guard = threading.Lock()
-        self._cache: dict[str, tuple[tuple[int, int], dict[int, PassBox]]] = {}
+        self._cache: dict[str, _Parsed] = {}
 
     @contextmanager
     def editing(self, video_id: str) -> Iterator[None]:
@@ -27,7 +38,10 @@ class AnnotationManager:
             yield
 
     def passes(self, data: DataDir, run_id: str | None) -> dict[int, PassBox]:
-        """Frame -> box of a run's trace (cached by the trace file's size and mtime)."""
+        """Frame -> box of a run's trace. Traces only grow while a run is live (a resume
+        swaps in a new file), so the cache keeps where it stopped reading and parses only
+        the complete lines appended since: a poll of a live track costs the new frames,
+        not the whole trace."""
         if run_id is None:
             return {}
         path = data.trace_path(run_id)
@@ -35,21 +49,41 @@ class AnnotationManager:
             st = path.stat()
         except FileNotFoundError:
             return {}
-        key = (st.st_size, st.st_mtime_ns)
         with self._guard:
             hit = self._cache.get(run_id)
-        if hit is not None and hit[0] == key:
-            return hit[1]
-        _, frames = read_run_trace(path)
-        out = {
-            f.index: PassBox(
-                f.box_xywh(), float(f.confidence), bool(f.failed), f.redetection is not None
+        if hit is not None and hit.inode == st.st_ino and hit.offset == st.st_size:
+            return dict(hit.boxes)
+        if hit is None or hit.inode != st.st_ino or st.st_size < hit.offset:
+            hit = _Parsed(st.st_ino, 0, {})
+        try:
+            with path.open("rb") as fh:
+                if fh.seek(hit.offset) != hit.offset:
+                    return dict(hit.boxes)
+                chunk = fh.read(max(0, st.st_size - hit.offset))
+        except FileNotFoundError:
+            return {}
+        cut = chunk.rfind(b"\n") + 1  # a live writer may be mid-line
+        boxes = dict(hit.boxes)
+        for line in chunk[:cut].splitlines():
+            if not line.strip():
+                continue
+            try:
+                d = json.loads(line)
+            except json.JSONDecodeError:
+                log.warning("%s: unreadable line after %d frames", path, len(boxes))
+                break
+            if "header" in d:
+                continue
+            cx, cy, w, h = (float(v) for v in d["box"])
+            boxes[int(d["index"])] = PassBox(
+                (cx - w / 2, cy - h / 2, w, h),  # as FrameTrace.box_xywh
+                float(d["confidence"]),
+                bool(d["failed"]),
+                d.get("redetection") is not None,
             )
-            for f in frames
-        }
         with self._guard:
-            self._cache[run_id] = (key, out)
-        return out
+            self._cache[run_id] = _Parsed(st.st_ino, hit.offset + cut, boxes)
+        return dict(boxes)
 
     def forget(self, run_id: str) -> None:
         with self._guard:

@@ -6,9 +6,10 @@ from __future__ import annotations
 
 from typing import TYPE_CHECKING
 
+from app.annotation.manager import video_track
 from app.debugger.geometry import XYWH
 from app.errors import ApiError
-from app.tracks import TrackFormat, export, merge_track
+from app.tracks import TrackFormat, export
 
 if TYPE_CHECKING:
     from app.debugger.session import Session
@@ -70,12 +71,7 @@ def track_bytes(s: Session, fmt: TrackFormat) -> bytes:
     """The video's merged annotation track, as ``GET /api/videos/{id}/track`` makes it."""
     assert s.video is not None
     video, services = s.video, s.services
-    track = merge_track(
-        video,
-        services.store.list_annotations(video.id),
-        services.store.list_runs(video_id=video.id, limit=1_000_000),
-        services.data,
-    )
+    track = video_track(services, video)  # the segment workflow's, or the older rule
     return export(track, video, fmt, services.data.tmp)
 
 

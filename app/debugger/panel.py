@@ -54,6 +54,10 @@ class Panel:
     dl_track: Any
     dl_trace: Any
     links: Any
+    review_info: Any  # the segment workflow's review list (app.debugger.review_panel)
+    review_keyframe: Any
+    review_accept: Any
+    review_folder: Any
 
     @property
     def box_fields(self) -> tuple[Any, Any, Any, Any]:
@@ -131,4 +135,10 @@ def build_panel(gui: viser.GuiApi, backend_url: str) -> Panel:
         w["dl_track"] = gui.add_button("Download track")
         w["dl_trace"] = gui.add_button("Download trace")
         w["links"] = gui.add_html("")
+
+    with gui.add_folder("Review list"):
+        w["review_info"] = gui.add_markdown("no video in the segment workflow")
+        w["review_keyframe"] = gui.add_button("Keyframe here (re-track segments)")
+        w["review_accept"] = gui.add_button("Accept this frame")
+        w["review_folder"] = gui.add_folder("Frames to check", expand_by_default=True)
     return Panel(**w)

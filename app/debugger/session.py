@@ -38,6 +38,7 @@ from app.debugger.model import (
 from app.debugger.panel import NO_COMPARE, NO_RUN, build_panel
 from app.debugger.playback import Player
 from app.debugger.render import WHITE, render, update_curve
+from app.debugger.review_panel import ReviewPanel
 from app.debugger.scene import FrameScene
 from app.errors import ApiError
 from tracker_core.models import RANDOM_WEIGHTS
@@ -153,6 +154,7 @@ class Session:
         p.cancel.on_click(g(lambda: control.cancel(self)))
         p.dl_track.on_click(g(lambda: control.download_track(self)))
         p.dl_trace.on_click(g(lambda: control.download_trace(self)))
+        self.review = ReviewPanel(self)  # wires the "Review list" folder
 
     # ------------------------------------------------------------------ library
     def _refresh_videos(self) -> None:
@@ -494,6 +496,7 @@ class Session:
                 self._refresh_videos()
             if self.video is None:
                 return
+            self.review.tick()
             self.refresh_runs()
             compare_changed = self.compare_trace is not None and self.compare_trace.refresh()
             if self.trace is None:

@@ -142,3 +142,47 @@ def test_the_comparison_rules_pick_one_pass_per_frame():
         "backward",
     }
     assert merge_passes(-1, 3, {}, {0: _p(4.0)}, "forward")[0].source == "backward"
+
+
+def test_pass_cache_reads_a_growing_trace_incrementally(tmp_path):
+    """The cache parses only appended complete lines, and starts over on a new file (a
+    resume) or a shorter one; it always equals a full read of the trace."""
+    import os
+
+    from app.annotation.state import AnnotationManager
+    from app.storage import DataDir
+    from app.tracks import traced_boxes
+    from tests.app.test_debugger_units import HEADER, crafted_frames
+    from tracker_core.trace import write_trace
+
+    data = DataDir(tmp_path)
+    data.create()
+    run_id = "0123456789abcdef"
+    path = data.trace_path(run_id)
+    frames = crafted_frames(8)
+    write_trace(path, HEADER, frames[:3])
+    cache = AnnotationManager()
+
+    def same() -> None:
+        got = cache.passes(data, run_id)
+        assert {f: p.box for f, p in got.items()} == traced_boxes(path)
+
+    same()
+    lines = [line for line in path.read_text().splitlines(keepends=True)]
+    full = tmp_path / "full.jsonl"
+    write_trace(full, HEADER, frames)
+    rest = full.read_text().splitlines(keepends=True)[4:]
+    with path.open("a") as fh:  # a live writer: one frame and half of the next
+        fh.write(rest[0] + rest[1][:25])
+    got = cache.passes(data, run_id)
+    assert sorted(got) == [f.index for f in frames[:4]]
+    with path.open("a") as fh:
+        fh.write(rest[1][25:] + "".join(rest[2:]))
+    same()
+    assert sorted(cache.passes(data, run_id)) == [f.index for f in frames]
+    tmp = path.with_suffix(".tmp")  # a resume: a rewritten file swapped in
+    tmp.write_text("".join(lines[:3]))
+    os.replace(tmp, path)
+    same()
+    assert len(cache.passes(data, run_id)) == 2
+    assert cache.passes(data, None) == {} and cache.passes(data, "fedcba9876543210") == {}
