@@ -330,6 +330,7 @@ def annotate(
     video = api.call(
         "POST",
         "/api/videos",
+        params={"wait": "true"},  # answered once the server has decoded it
         files={"file": (f"{seq.name}.zip", sequence_zip(seq))},
         data={"name": f"{seq.name} ({workflow}, seed {seed})"},
     )

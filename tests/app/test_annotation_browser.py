@@ -36,7 +36,9 @@ def test_review_panel_keyframe_jump_and_accept(tmp_path):
         serve(app_settings(tmp_path / "data")) as base,
         httpx.Client(base_url=base, timeout=60) as http,
     ):
-        vid = http.post("/api/videos", files={"file": ("clip.mp4", path.read_bytes())}).json()["id"]
+        vid = http.post(
+            "/api/videos?wait=true", files={"file": ("clip.mp4", path.read_bytes())}
+        ).json()["id"]
         with playwright.sync_playwright() as pw:
             browser = pw.chromium.launch(executable_path=str(CHROMIUM), args=FLAGS)
             try:
