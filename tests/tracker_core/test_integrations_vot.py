@@ -116,16 +116,28 @@ def _polygon(row: np.ndarray) -> Polygon:
     return Polygon.create([(float(row[i]), float(row[i + 1])) for i in range(0, 8, 2)])
 
 
-def _reference(
-    folder: Path, gt: np.ndarray, seed: int = SEED, inits: tuple[int, ...] = (0, REINIT)
-) -> np.ndarray:
-    """The same run in-process: one tracker per (re)initialisation, the same seed."""
+def _sent(box: np.ndarray) -> np.ndarray:
+    """A box as the server gets it: TraX carries single-precision floats."""
+    return np.asarray(box, dtype=np.float32).astype(np.float64)
+
+
+def _polygon_bbox_sent(row: np.ndarray) -> np.ndarray:
+    """A polygon's bounding box as the server computes it from the points TraX carries."""
+    points = _sent(row).reshape(4, 2)
+    (x1, y1), (x2, y2) = points.min(axis=0), points.max(axis=0)
+    return np.array([x1, y1, x2 - x1, y2 - y1])
+
+
+def _reference(folder: Path, inits: dict[int, np.ndarray], seed: int = SEED) -> np.ndarray:
+    """The same run in-process: one tracker per (re)initialisation (frame -> the box the
+    server got), the same seed. Exact boxes matter: the tracker is chaotic enough that a
+    1e-5 px change of the first box can flip a refinement a few frames later."""
     boxes = []
     for frame_index in range(N_FRAMES):
         frame = read_image(folder / "color" / f"{frame_index + 1:08d}.jpg")
         if frame_index in inits:
             tracker = create_tracker("mt", None, seed, FAST).tracker
-            boxes.append(tracker.initialize(frame, Box.from_xywh(*gt[frame_index])).box_xywh())
+            boxes.append(tracker.initialize(frame, Box.from_xywh(*inits[frame_index])).box_xywh())
         else:
             boxes.append(tracker.track(frame).box_xywh())
     return np.array(boxes)
@@ -169,7 +181,8 @@ def test_trax_session_with_polygon_rectangle_reinit_and_memory_images(
 
     boxes = np.array([b for b, _ in replies])
     # TraX carries single-precision floats
-    np.testing.assert_allclose(boxes, _reference(vot_sequence, seq.groundtruth), atol=1e-3)
+    inits = {0: _polygon_bbox_sent(polygons[0]), REINIT: _sent(seq.groundtruth[REINIT])}
+    np.testing.assert_allclose(boxes, _reference(vot_sequence, inits), atol=1e-3)
     np.testing.assert_allclose(boxes[0], seq.groundtruth[0], atol=1e-3)  # polygon's bbox
     np.testing.assert_allclose(boxes[REINIT], seq.groundtruth[REINIT], atol=1e-3)
     tracked = [p for i, (_, p) in enumerate(replies) if i not in (0, REINIT)]
@@ -214,7 +227,7 @@ def test_the_vot_toolkit_runs_the_readme_stanza(vot_sequence: Path, tmp_path: Pa
     stanza = _readme_stanza()
     # the README's `python` is the virtualenv's; lighter settings keep the test short
     stanza = re.sub(r"command = python ", f"command = {sys.executable} ", stanza)
-    stanza = stanza.rstrip("\n") + " " + " ".join(FAST_ARGS) + "\n"
+    stanza = stanza.rstrip("\n") + " --threads 1 " + " ".join(FAST_ARGS) + "\n"
     workspace = tmp_path / "workspace"
     workspace.mkdir()
     (workspace / "trackers.ini").write_text(stanza)
@@ -232,9 +245,10 @@ def test_the_vot_toolkit_runs_the_readme_stanza(vot_sequence: Path, tmp_path: Pa
     finally:
         runtime.stop()
     xywh = np.array([[b.x, b.y, b.width, b.height] for b in boxes])
-    gt = load_sequences(vot_sequence)[0].groundtruth
+    polygons = np.loadtxt(vot_sequence / "groundtruth.txt", delimiter=",")
     # the stanza's seed (0), one initialisation
-    np.testing.assert_allclose(xywh, _reference(vot_sequence, gt, 0, (0,)), atol=1e-3)
+    reference = _reference(vot_sequence, {0: _polygon_bbox_sent(polygons[0])}, seed=0)
+    np.testing.assert_allclose(xywh, reference, atol=1e-3)
 
 
 def test_region_conversion_and_params() -> None:
