@@ -21,7 +21,9 @@ a key derived from the token and a random secret kept in the data dir (``session
 mode 0600): a restart keeps browsers logged in, a new token logs everyone out. Set
 ``HttpOnly``, ``SameSite=Strict``, ``Path=/``, ``Max-Age`` = ``settings.session_hours``
 (``Secure`` when the request came over HTTPS). Logout clears it and revokes its nonce for
-the life of the process.
+the life of the process. One exception to cookies: the Rerun viewer's wasm fetches the
+``.rrd`` without credentials, so its page passes a signed, expiring grant for that one path
+(``?grant=``, :meth:`SessionSigner.grant`).
 """
 
 from __future__ import annotations
@@ -35,7 +37,7 @@ import threading
 import time
 from http.cookies import SimpleCookie
 from pathlib import Path
-from urllib.parse import quote, urlsplit
+from urllib.parse import parse_qs, quote, urlsplit
 
 from starlette.datastructures import Headers
 from starlette.types import ASGIApp, Receive, Scope, Send
@@ -140,6 +142,20 @@ class SessionSigner:
         with self._lock:
             return nonce not in self._revoked
 
+    def grant(self, path: str, ttl_seconds: int = 6 * 3600) -> str:
+        """A capability for GETs of one path (``?grant=``), for clients that send no
+        cookie: the Rerun viewer's wasm fetches its ``.rrd`` without credentials."""
+        expiry = int(time.time() + ttl_seconds)
+        return f"{expiry}.{self._sign(f'grant:{path}:{expiry}')}"
+
+    def grant_valid(self, path: str, value: str | None) -> bool:
+        if not value or value.count(".") != 1:
+            return False
+        expiry, signature = value.split(".")
+        if not expiry.isdigit() or int(expiry) <= time.time():
+            return False
+        return hmac.compare_digest(signature, self._sign(f"grant:{path}:{expiry}"))
+
     def revoke(self, value: str | None) -> None:
         if self.valid(value):
             assert value is not None
@@ -195,6 +211,10 @@ class GuardMiddleware:
             return None
         if path in PUBLIC_PATHS or self.authenticated(headers):
             return None
+        if method in ("GET", "HEAD") and self.signer is not None:
+            query = parse_qs(scope.get("query_string", b"").decode("latin-1"))
+            if self.signer.grant_valid(path, (query.get("grant") or [None])[0]):
+                return None
         if method in ("GET", "HEAD") and "text/html" in headers.get("accept", ""):
             query = scope.get("query_string", b"").decode("latin-1")
             target = path + ("?" + query if query else "")

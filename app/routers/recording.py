@@ -34,9 +34,11 @@ _ERRORS: dict[int | str, dict[str, Any]] = {
 RRD_MEDIA_TYPE = "application/octet-stream"
 
 
-def viewer_url(run_id: str) -> str:
+def viewer_url(run_id: str, grant: str | None = None) -> str:
     """The embedded viewer opening a run's recording (same origin)."""
-    return f"/rerun/?url=/api/runs/{run_id}/recording.rrd&hide_welcome_screen&renderer=webgl"
+    # Token mode: the viewer's wasm fetches without cookies: a grant for this one path.
+    extra = "" if grant is None else f"%3Fgrant%3D{grant}"
+    return f"/rerun/?url=/api/runs/{run_id}/recording.rrd{extra}&hide_welcome_screen&renderer=webgl"
 
 
 def _recordings(services: ServicesDep) -> Recordings:
@@ -157,7 +159,7 @@ _PAGE = """<!doctype html>
     response_class=HTMLResponse,
     responses={404: {"description": "no such run"}, 422: {"description": "invalid input"}},
 )
-def recording_page(run_id: RunId, services: ServicesDep) -> HTMLResponse:
+def recording_page(run_id: RunId, services: ServicesDep, request: Request) -> HTMLResponse:
     """A page that shows the run's recording in the embedded Rerun viewer (a run with no
     frames yet gets a message that reloads until it has some)."""
     run = require_run(services, run_id)
@@ -171,7 +173,9 @@ def recording_page(run_id: RunId, services: ServicesDep) -> HTMLResponse:
         )
     else:
         refresh = ""
-        src = html.escape(viewer_url(run_id), quote=True)
+        signer = getattr(request.app.state, "signer", None)
+        grant = None if signer is None else signer.grant(f"/api/runs/{run_id}/recording.rrd")
+        src = html.escape(viewer_url(run_id, grant), quote=True)
         body = f'<iframe id="rerun" title="Rerun viewer" src="{src}"></iframe>'
     note = "in progress: reload to see later frames" if active else ""
     page = _PAGE.format(

@@ -219,3 +219,24 @@ def test_debugger_websocket_needs_the_login_and_our_origin(env):
     client.cookies.clear()
     auth = {"Authorization": f"Bearer {TOKEN}"}
     assert len(_ws_first_message(client, auth)) > 0  # scripts: the header, no Origin
+
+
+def test_viewer_grant_opens_one_recording_without_a_cookie(env):
+    """The Rerun viewer's wasm fetches the .rrd without cookies: the page signs a grant."""
+    client, _, run = env
+    _login(client)
+    page = client.get(f"/runs/{run['id']}/rerun")
+    assert page.status_code == 200
+    grant = page.text.split("%3Fgrant%3D", 1)[1].split("&", 1)[0]
+    client.cookies.clear()
+    rrd = f"/api/runs/{run['id']}/recording.rrd"
+    assert client.get(rrd).status_code == 401
+    assert client.get(rrd, params={"grant": grant}).status_code == 200
+    assert client.get(f"/api/runs/{run['id']}", params={"grant": grant}).status_code == 401
+    assert client.get("/api/videos", params={"grant": grant}).status_code == 401
+    assert client.delete(rrd, params={"grant": grant}).status_code == 401  # GET only
+    expiry, sig = grant.split(".")
+    assert client.get(rrd, params={"grant": f"{int(expiry) + 1}.{sig}"}).status_code == 401
+    signer: SessionSigner = client.app.state.signer
+    old = signer.grant(rrd, ttl_seconds=-1)
+    assert client.get(rrd, params={"grant": old}).status_code == 401

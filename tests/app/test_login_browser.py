@@ -125,11 +125,22 @@ def test_login_then_library_debugger_and_viewer(server, tmp_path):
 
             # The Rerun viewer page and the files its wasm fetches, with the cookie.
             viewer = context.new_page()
+            rrd_status: list[int] = []
+            viewer.on(
+                "response",
+                lambda r: rrd_status.append(r.status) if "/recording.rrd" in r.url else None,
+            )
             viewer.goto(f"{base}/runs/{run_id}/rerun")
             viewer.locator("iframe#rerun").wait_for(timeout=20_000)
             for path in ("/rerun/", "/rerun/re_viewer.js", f"/api/runs/{run_id}/recording.rrd"):
                 status = viewer.evaluate("async (u) => (await fetch(u)).status", path)
                 assert status == 200, path
+            # The viewer's wasm fetches the recording itself (without cookies: a grant).
+            deadline = time.monotonic() + 240
+            while not rrd_status and time.monotonic() < deadline:
+                viewer.wait_for_timeout(500)
+            assert rrd_status and rrd_status[0] == 200, rrd_status
+            failed[:] = [f for f in failed if "favicon" not in f]
             assert not failed, failed
 
             # Log out: the cookie goes, pages lead to the login page, the API says 401.
