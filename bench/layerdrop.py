@@ -109,18 +109,18 @@ PROTOCOL: tuple[Config, ...] = (
         for d, sched in (("mnist", MNIST), ("animal", ANIMAL))
     ),
     Config(
-        "full", "vgg11", "mnist", 1.0, 128, 500, batch_size=16, runs=CORE_RUNS, seeds=(0,), **MNIST
+        "full", "vgg11", "mnist", 1.0, 64, 500, batch_size=8, runs=CORE_RUNS, seeds=(0,), **MNIST
     ),
     Config(
         "timr",
         "timr",
         "patches",
         None,
-        64,
+        32,
         500,
         20,
         2,
-        batch_size=8,
+        batch_size=4,
         runs=CORE_RUNS,
         seeds=(0,),
         eval_every=4,
@@ -247,6 +247,10 @@ class Cell:
         if len(self.values) == 1:
             return f"{m:.1f}"
         return f"{m:.1f} ± {statistics.stdev(self.values):.1f}"
+
+    @property
+    def std(self) -> float:
+        return statistics.stdev(self.values) if len(self.values) > 1 else float("nan")
 
     @property
     def mean(self) -> float:
@@ -395,10 +399,10 @@ def cache_table(out: Path, configs: Sequence[Config], rule: str) -> str:
     epoch after its last cache was built; replaced: the freeze run's ``tail_seconds`` (the
     no-grad forward through the same frozen units) on the same epochs.
     """
-    cols = ["network", "data", "seeds", "cache MB (max)", "builds", "build s (total)",
-            "read s/epoch", "frozen forward s/epoch (freeze)", "drop epoch cpu s (end)",
-            "freeze epoch cpu s (end)", "SGD epoch cpu s"]  # fmt: skip
-    lines = ["| " + " | ".join(cols) + " |", "|" + "---|" * len(cols)]
+    cols = ["network", "data", "seeds", "cache MB (max)", "builds", "build ms (total)",
+            "read ms/epoch", "frozen forward ms/epoch (freeze)", "drop epoch ms (end)",
+            "freeze epoch ms (end)", "SGD epoch ms"]  # fmt: skip
+    lines = [row(cols), "|" + "---|" * len(cols)]
     for config in configs:
         c = {k: Cell() for k in cols[3:]}
         seeds = []
@@ -412,28 +416,20 @@ def cache_table(out: Path, configs: Sequence[Config], rule: str) -> str:
             after = [k for k, e in enumerate(log_d) if e["epoch"] > last_build]
             c["cache MB (max)"].values.append(max(e["cache_bytes"] for e in log_d) / 1e6)
             c["builds"].values.append(sum(1 for e in log_d if e["cache_seconds"] > 0))
-            c["build s (total)"].values.append(sum(e["cache_seconds"] for e in log_d))
+            c["build ms (total)"].values.append(1e3 * sum(e["cache_seconds"] for e in log_d))
             if after:
-                c["read s/epoch"].values.append(
-                    statistics.fmean(log_d[k]["tail_seconds"] for k in after)
-                )
-                c["frozen forward s/epoch (freeze)"].values.append(
-                    statistics.fmean(log_f[k]["tail_seconds"] for k in after)
-                )
-                c["drop epoch cpu s (end)"].values.append(
-                    statistics.fmean(log_d[k]["cpu_seconds"] for k in after)
-                )
-                c["freeze epoch cpu s (end)"].values.append(
-                    statistics.fmean(log_f[k]["cpu_seconds"] for k in after)
-                )
-            c["SGD epoch cpu s"].values.append(statistics.fmean(e["cpu_seconds"] for e in s["log"]))
-        if seeds:
-            fmt = [f"{v.mean:.3f}" if v.values and v.mean < 10 else str(v) for v in c.values()]
-            lines.append(
-                "| "
-                + " | ".join([label(config), config.data, ",".join(map(str, seeds)), *fmt])
-                + " |"
+                for col, log, key in (
+                    ("read ms/epoch", log_d, "tail_seconds"),
+                    ("frozen forward ms/epoch (freeze)", log_f, "tail_seconds"),
+                    ("drop epoch ms (end)", log_d, "cpu_seconds"),
+                    ("freeze epoch ms (end)", log_f, "cpu_seconds"),
+                ):
+                    c[col].values.append(1e3 * statistics.fmean(log[k][key] for k in after))
+            c["SGD epoch ms"].values.append(
+                1e3 * statistics.fmean(e["cpu_seconds"] for e in s["log"])
             )
+        if seeds:
+            lines.append(row([label(config), config.data, ",".join(map(str, seeds)), *c.values()]))
     return "\n".join(lines)
 
 
@@ -490,7 +486,7 @@ def plot(out: Path, config: Config, rule: str) -> Path | None:
         ax.set_title(title, fontsize=10)
         ax.set_xlabel("epoch")
         ax.grid(alpha=0.3)
-    axes[0].legend(fontsize=7)
+    axes[0].legend(fontsize=7, loc="upper right")
     seed = min(found)
     fig.suptitle(f"{label(config)} on {config.data}, {config.max_train} images, seed {seed}")
     fig.tight_layout()
