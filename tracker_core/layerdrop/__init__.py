@@ -5,7 +5,8 @@ During training (:mod:`.train`) the per-unit gradient statistics of each epoch g
 score ``P_l`` (eq. 5.2, :mod:`.score`); standardised over the head's conv units (eq. 5.3)
 they pick the candidates ``l_z..l_n*`` (eq. 5.4), which are dropped when the median rule
 holds (``TrainConfig.rule`` / ``--rule``: the literal ``thesis`` rule or a variant,
-:data:`.score.RULES`; the default is the one the 3-seed benchmark picked). Dropped units form the *tail*: it runs once over the training set and its outputs
+:data:`.score.RULES`; the default is the one the benchmark picked). Dropped units form the
+*tail*: it runs once over the training set and its outputs
 (for residual blocks also the pending skip inputs) are cached on disk (:mod:`.cache`);
 from then on only the *head* trains, on the cache. Head and tail are the full model's own
 modules, so the full model -- what is validated and saved -- always holds the newest
