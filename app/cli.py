@@ -35,11 +35,10 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
-from tracker_core.backbones import BACKBONES
 from tracker_core.boxes import Box, iou_cxcywh, xywh_to_cxcywh
 from tracker_core.datasets import Sequence, SequenceError, load_sequences, write_otb_boxes
 from tracker_core.evaluation import PROTOCOLS, EvalConfig, format_table, run_evaluation
-from tracker_core.params import TrackerParams, with_overrides
+from tracker_core.params import TrackerParams, add_variant_arguments, with_overrides
 from tracker_core.peers import PEERS
 from tracker_core.runner import boxes_xywh, create_tracker, trace_header, track_sequence
 from tracker_core.synthetic import SyntheticConfig, make_sequence
@@ -189,29 +188,6 @@ def parse_trackers(text: str) -> tuple[str, ...]:
     return names
 
 
-def add_timr_options(parser: argparse.ArgumentParser) -> None:
-    """What picks a TIMR variant: the trunk (for 'random' weights), parameters, threads."""
-    parser.add_argument(
-        "--backbone",
-        choices=tuple(BACKBONES),
-        default=None,
-        help="trunk under --weights random (default vggm); a checkpoint names its own",
-    )
-    parser.add_argument(
-        "--set",
-        action="append",
-        default=[],
-        metavar="KEY=VALUE",
-        help="override a tracker parameter (tracker_core.params.TrackerParams); repeatable",
-    )
-    parser.add_argument(
-        "--threads",
-        type=int,
-        default=None,
-        help="torch threads per run (recorded with the results; default: cores / jobs)",
-    )
-
-
 def cmd_eval(args: argparse.Namespace) -> int:
     try:
         # only a --set makes a variant: without one the run keeps EvalConfig's default
@@ -285,7 +261,9 @@ def _add_eval(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     ev.add_argument("--protocol", choices=tuple(PROTOCOLS), default="otb")
     ev.add_argument("--out", type=Path, required=True)
     ev.add_argument("--quiet", action="store_true", help="no progress bar")
-    add_timr_options(ev)
+    add_variant_arguments(
+        ev, "torch threads per run (recorded with the results; default: cores / jobs)"
+    )
     ev.set_defaults(func=cmd_eval)
 
 
@@ -326,7 +304,7 @@ def build_parser() -> argparse.ArgumentParser:
         "--rrd", type=Path, default=None, help="also write a Rerun recording (.rrd) to FILE"
     )
     track.add_argument("--quiet", action="store_true", help="no progress bar")
-    add_timr_options(track)
+    add_variant_arguments(track, "torch threads (recorded in the trace; default: torch's)")
     track.set_defaults(func=cmd_track)
     _add_eval(sub)
     add_train_parser(sub)

@@ -10,10 +10,12 @@ with ``dataclasses.replace`` (or ``with_overrides``: ``timr track/eval --set KEY
 
 from __future__ import annotations
 
+import argparse
 import dataclasses
 from dataclasses import dataclass
 
 from tracker_core.actions import SIGMA, Mode
+from tracker_core.backbones import BACKBONES
 from tracker_core.patches import BOX_CELL_STRIDE
 
 
@@ -146,3 +148,25 @@ def with_overrides(params: TrackerParams, items: list[str] | tuple[str, ...]) ->
         except ValueError:
             raise ValueError(f"--set {item!r}: {key} takes a {type(current).__name__}") from None
     return dataclasses.replace(params, **changes)  # type: ignore[arg-type]
+
+
+def add_variant_arguments(
+    parser: argparse.ArgumentParser, threads_help: str = "torch threads"
+) -> None:
+    """The command-line options that pick a TIMR variant (``timr track/eval``, the VOT
+    server): the trunk under 'random' weights, parameter overrides, the thread count."""
+    parser.add_argument(
+        "--backbone",
+        choices=tuple(BACKBONES),
+        default=None,
+        help="trunk under --weights random (default: the shipped models'); "
+        "a checkpoint names its own",
+    )
+    parser.add_argument(
+        "--set",
+        action="append",
+        default=[],
+        metavar="KEY=VALUE",
+        help="override a tracker parameter (tracker_core.params.TrackerParams); repeatable",
+    )
+    parser.add_argument("--threads", type=int, default=None, help=threads_help)

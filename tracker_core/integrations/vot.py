@@ -42,10 +42,9 @@ from trax.image import Image as TraxImage
 from trax.region import Rectangle, Region
 from trax.server import Server
 
-from tracker_core.backbones import BACKBONES
 from tracker_core.boxes import Box
 from tracker_core.datasets import SequenceError, read_image
-from tracker_core.params import TrackerParams, with_overrides
+from tracker_core.params import TrackerParams, add_variant_arguments, with_overrides
 from tracker_core.runner import create_tracker
 from tracker_core.tracker import TIMRTracker
 
@@ -103,20 +102,7 @@ def build_parser() -> argparse.ArgumentParser:
         help="checkpoint (.pt), or 'random'; default: the shipped model",
     )
     parser.add_argument("--seed", type=int, default=0)
-    parser.add_argument(
-        "--backbone",
-        choices=tuple(BACKBONES),
-        default=None,
-        help="trunk under --weights random (default vggm); a checkpoint names its own",
-    )
-    parser.add_argument(
-        "--set",
-        action="append",
-        default=[],
-        metavar="KEY=VALUE",
-        help="override a tracker parameter (tracker_core.params.TrackerParams); repeatable",
-    )
-    parser.add_argument("--threads", type=int, default=None, help="torch threads")
+    add_variant_arguments(parser)
     return parser
 
 
