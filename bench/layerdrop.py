@@ -15,7 +15,9 @@ shared machine hits them alike; process CPU time is recorded next to wall time a
 tables use CPU time (``T cpu``), which load changes far less.
 
 Every finished run is one JSON file under ``OUT/runs/`` (written atomically): a killed
-benchmark continues where it stopped when started again with the same arguments, and
+benchmark continues where it stopped when started again with the same arguments (a run
+file whose recorded lr, lr steps, batch, epochs or seed differ from its configuration's,
+or a freeze run whose drop run has another schedule, is rerun, not resumed), and
 ``--tables-only`` re-prints the tables and plots from whatever runs exist. The tables
 (mean +- std over the seeds present) go to stdout and ``OUT/tables.md``; the per-epoch plots
 (forward MACs, parameters in the forward pass, seconds per epoch with the caching time
@@ -62,6 +64,11 @@ class Config:
     extra_runs: tuple[str, ...] = ()  # second pass (after every configuration's first)
     seeds: tuple[int, ...] = (0, 1, 2)
     eval_every: int = 10
+    lr: float | None = None  # None: the family's DEFAULT_LR (then not in the name)
+
+    @property
+    def learning_rate(self) -> float:
+        return DEFAULT_LR[self.model] if self.lr is None else self.lr
 
     @property
     def all_runs(self) -> tuple[str, ...]:
@@ -70,7 +77,8 @@ class Config:
     @property
     def name(self) -> str:
         w = "default" if self.width is None else f"{self.width:g}"
-        return f"{self.model}_{self.data}_w{w}_n{self.max_train}_e{self.epochs}-{self.warmup}"
+        lr = "" if self.lr is None else f"_lr{self.lr:g}"
+        return f"{self.model}_{self.data}_w{w}_n{self.max_train}_e{self.epochs}-{self.warmup}{lr}"
 
 
 CORE_RUNS = ("sgd", f"drop-{DEFAULT_RULE}", f"freeze-{DEFAULT_RULE}")
@@ -108,8 +116,15 @@ PROTOCOL: tuple[Config, ...] = (
         Config("r50", "resnet50", d, None, 256, 1000, batch_size=32, runs=CORE_RUNS, **sched)
         for d, sched in (("mnist", MNIST), ("animal", ANIMAL))
     ),
-    Config(
-        "full", "vgg11", "mnist", 1.0, 64, 500, batch_size=8, runs=CORE_RUNS, seeds=(0,), **MNIST
+    # Full width against the default 1/8 width on the same 64 images, batch and lr. lr 0.05
+    # does not train VGG-11 at full width with batch 8 (loss stuck at 2.19, chance accuracy)
+    # and 0.01 is erratic; 0.003 trains (SGD, 10 epochs: training loss 2.27 -> 0.004, 75 %
+    # of the 500 test images).
+    *(
+        Config(
+            "full", "vgg11", "mnist", w, 64, 500, batch_size=8, runs=CORE_RUNS, lr=0.003, **MNIST
+        )
+        for w in (1.0, None)
     ),
     Config(
         "timr",
@@ -122,7 +137,6 @@ PROTOCOL: tuple[Config, ...] = (
         2,
         batch_size=4,
         runs=CORE_RUNS,
-        seeds=(0,),
         eval_every=4,
     ),
 )
@@ -133,6 +147,41 @@ PROTOCOL: tuple[Config, ...] = (
 
 def run_path(out: Path, config: Config, seed: int, run: str) -> Path:
     return out / "runs" / f"{config.name}_s{seed}_{run}.json"
+
+
+def mismatch(result: dict[str, Any], config: Config, seed: int) -> str | None:
+    """Why a stored run is not a run of ``config`` (the name does not hold every setting:
+    a run file from before a change of lr / batch / lr steps must not be resumed); None:
+    it is."""
+    want = {
+        "lr": config.learning_rate,
+        "lr_steps": list(config.lr_steps),
+        "batch_size": config.batch_size,
+        "epochs": config.epochs,
+        "warmup": config.warmup,
+        "seed": seed,
+    }
+    for key, value in want.items():
+        if result.get(key) != value:
+            return f"{key} {result.get(key)!r} != {value!r}"
+    return None
+
+
+def stored(out: Path, config: Config, seed: int, run: str) -> dict[str, Any] | None:
+    """The finished run's result if its file exists and matches ``config``."""
+    path = run_path(out, config, seed, run)
+    if not path.exists():
+        return None
+    result = cast(dict[str, Any], json.loads(path.read_text()))
+    why = mismatch(result, config, seed)
+    if why is None and run.startswith("freeze-"):
+        drop = stored(out, config, seed, "drop-" + run.split("-", 1)[1])
+        if drop is None or drop["dropped_at"] != result["dropped_at"]:
+            why = "its drop run is missing or has another schedule"
+    if why is not None:
+        print(f"stale, ignored: {path.name} ({why})", flush=True)
+        return None
+    return result
 
 
 def schedule_of(out: Path, config: Config, seed: int, run: str) -> dict[str, int]:
@@ -147,7 +196,7 @@ def train_config(config: Config, run: str, seed: int, out: Path) -> TrainConfig:
         strategy=cast(Strategy, strategy),
         epochs=config.epochs,
         warmup=config.warmup,
-        lr=DEFAULT_LR[config.model],
+        lr=config.learning_rate,
         lr_steps=config.lr_steps,
         batch_size=config.batch_size,
         seed=seed,
@@ -201,7 +250,7 @@ def pending(
                 if seed not in config.seeds:
                     continue
                 for run in config.runs if first else config.extra_runs:
-                    if not run_path(out, config, seed, run).exists():
+                    if stored(out, config, seed, run) is None:
                         yield config, seed, run
 
 
@@ -281,9 +330,9 @@ def load_runs(out: Path, config: Config) -> dict[int, dict[str, dict[str, Any]]]
     found: dict[int, dict[str, dict[str, Any]]] = {}
     for seed in config.seeds:
         for run in config.all_runs:
-            path = run_path(out, config, seed, run)
-            if path.exists():
-                found.setdefault(seed, {})[run] = json.loads(path.read_text())
+            result = stored(out, config, seed, run)
+            if result is not None:
+                found.setdefault(seed, {})[run] = result
     return found
 
 
@@ -300,7 +349,7 @@ def main_table(out: Path, configs: Sequence[Config], rule: str) -> tuple[str, li
         "network", "data", "N", "seeds", "SGD T cpu (s)", "SGD A (%)", "SGD A best",
         "Freeze T cpu", "Freeze A", "Freeze ΔT (%)", "Drop T cpu", "Drop A", "Drop A best",
         "Drop ΔT (%)", "Drop ΔT wall (%)", "Drop vs Freeze ΔT (%)", "Drop ΔA (pts)",
-        "MMAC SGD", "MMAC Drop", "ΔMAC (%)",
+        "Drop ΔA best (pts)", "MMAC SGD", "MMAC Drop", "ΔMAC (%)",
     ]  # fmt: skip
     lines = ["| " + " | ".join(cols) + " |", "|" + "---|" * len(cols)]
     summary = []
@@ -308,6 +357,7 @@ def main_table(out: Path, configs: Sequence[Config], rule: str) -> tuple[str, li
         d_run, f_run = f"drop-{rule}", f"freeze-{rule}"
         cells: dict[str, Cell] = {c: Cell() for c in cols[4:]}
         seeds = []
+        by_seed: dict[int, dict[str, float]] = {}
         for seed, runs in sorted(load_runs(out, config).items()):
             if not {"sgd", d_run} <= runs.keys():
                 continue
@@ -322,6 +372,14 @@ def main_table(out: Path, configs: Sequence[Config], rule: str) -> tuple[str, li
             cells["Drop ΔT (%)"].values.append(delta_t(s["cpu_s"], d["cpu_s"]))
             cells["Drop ΔT wall (%)"].values.append(delta_t(s["time_s"], d["time_s"]))
             cells["Drop ΔA (pts)"].values.append(d["accuracy"] - s["accuracy"])
+            cells["Drop ΔA best (pts)"].values.append(d["best_accuracy"] - s["best_accuracy"])
+            by_seed[seed] = {
+                "dT": delta_t(s["cpu_s"], d["cpu_s"]),
+                "dA": d["accuracy"] - s["accuracy"],
+                "dA_best": d["best_accuracy"] - s["best_accuracy"],
+            }
+            if f_run in runs:
+                by_seed[seed]["dF"] = delta_t(runs[f_run]["cpu_s"], d["cpu_s"])
             cells["MMAC SGD"].values.append(mean_macs(s))
             cells["MMAC Drop"].values.append(mean_macs(d))
             cells["ΔMAC (%)"].values.append(delta_t(mean_macs(s), mean_macs(d)))
@@ -346,6 +404,7 @@ def main_table(out: Path, configs: Sequence[Config], rule: str) -> tuple[str, li
                 "dT": cells["Drop ΔT (%)"].mean,
                 "dA": cells["Drop ΔA (pts)"].mean,
                 "dF": cells["Drop vs Freeze ΔT (%)"].mean,
+                "by_seed": by_seed,
             }
         )
     return "\n".join(lines), summary
@@ -355,9 +414,9 @@ def ablation_table(out: Path, configs: Sequence[Config]) -> str:
     """Every median-rule variant against the same SGD runs."""
     rules = [r for r in ABLATION]
     cols = ["network", "data", "rule", "seeds", "T cpu (s)", "ΔT (%)", "A (%)", "A best",
-            "ΔA (pts)", "units dropped", "first drop (epoch)"]  # fmt: skip
+            "ΔA (pts)", "ΔA best (pts)", "units dropped", "first drop (epoch)"]  # fmt: skip
     lines = ["| " + " | ".join(cols) + " |", "|" + "---|" * len(cols)]
-    means: dict[str, list[tuple[float, float]]] = {r: [] for r in rules}
+    means: dict[str, list[tuple[float, float, float]]] = {r: [] for r in rules}
     for config in configs:
         if not set(rules) & set(config.extra_runs):
             continue
@@ -375,20 +434,23 @@ def ablation_table(out: Path, configs: Sequence[Config]) -> str:
                 c["A (%)"].values.append(d["accuracy"])
                 c["A best"].values.append(d["best_accuracy"])
                 c["ΔA (pts)"].values.append(d["accuracy"] - s["accuracy"])
+                c["ΔA best (pts)"].values.append(d["best_accuracy"] - s["best_accuracy"])
                 c["units dropped"].values.append(len(d["dropped_at"]))
                 if d["dropped_at"]:
                     c["first drop (epoch)"].values.append(min(d["dropped_at"].values()))
             if seeds:
-                means[run].append((c["ΔT (%)"].mean, c["ΔA (pts)"].mean))
+                means[run].append((c["ΔT (%)"].mean, c["ΔA (pts)"].mean, c["ΔA best (pts)"].mean))
                 seed_list = ",".join(map(str, seeds))
                 lines.append(row([label(config), config.data, run[5:], seed_list, *c.values()]))
     lines.append("")
-    lines.append("Mean over the configurations above (ΔT %, ΔA points):")
+    lines.append("Mean over the configurations above (of each one's seed mean):")
     for run, vals in means.items():
         if vals:
-            t = statistics.fmean(v[0] for v in vals)
-            a = statistics.fmean(v[1] for v in vals)
-            lines.append(f"- {run[5:]}: ΔT {t:.1f} %, ΔA {a:+.2f} ({len(vals)} configurations)")
+            t, a, ab = (statistics.fmean(v[k] for v in vals) for k in range(3))
+            lines.append(
+                f"- {run[5:]}: ΔT {t:.1f} %, ΔA last {a:+.2f}, best {ab:+.2f} points "
+                f"({len(vals)} configurations)"
+            )
     return "\n".join(lines)
 
 
@@ -496,23 +558,45 @@ def plot(out: Path, config: Config, rule: str) -> Path | None:
     return path
 
 
+def headline(name: str, summary: Sequence[dict[str, Any]]) -> str:
+    """The mean over configurations of each configuration's seed mean; then, over the seeds
+    every configuration has, the spread of the per-seed means over configurations."""
+    keys = (("dT", "Drop ΔT {} %"), ("dA", "ΔA last {} points"),
+            ("dA_best", "ΔA best {} points"), ("dF", "Drop vs Freeze ΔT {} %"))  # fmt: skip
+    common = set.intersection(*(set(s["by_seed"]) for s in summary))
+    parts = []
+    for key, text in keys:
+        per_config = [
+            statistics.fmean(v[key] for v in s["by_seed"].values())
+            for s in summary
+            if all(key in v for v in s["by_seed"].values())
+        ]
+        if not per_config:
+            continue
+        value = f"{statistics.fmean(per_config):+.2f}" if "A" in key else ""
+        value = value or f"{statistics.fmean(per_config):.1f}"
+        per_seed = [
+            statistics.fmean(s["by_seed"][seed][key] for s in summary)
+            for seed in sorted(common)
+            if all(key in s["by_seed"][seed] for s in summary)
+        ]
+        if len(per_seed) > 1:
+            value += f" ± {statistics.stdev(per_seed):.{2 if 'A' in key else 1}f}"
+        parts.append(text.format(value) + ("" if len(per_config) == len(summary) else
+                                           f" ({len(per_config)} configurations)"))  # fmt: skip
+    seeds = ",".join(map(str, sorted(common))) or "none"
+    return (
+        f"{name}, mean over {len(summary)} configurations: " + "; ".join(parts)
+        + f" (± : std over seeds {seeds} of the mean over configurations)"
+    )  # fmt: skip
+
+
 def report(out: Path, configs: Sequence[Config], rule: str) -> str:
     main, summary = main_table(out, configs, rule)
     parts = [f"## Drop / freeze with rule `{rule}` (T: process CPU s; A: last epoch)", main]
-    for name, keep in (
-        (
-            "VGG + ResNet (sized-down widths)",
-            lambda s: s["family"] != "timr" and s["tier"] != "full",
-        ),
-    ):
-        sel = [s for s in summary if keep(s)]
-        if sel:
-            parts.append(
-                f"{name}: mean Drop ΔT {statistics.fmean(s['dT'] for s in sel):.1f} %, "
-                f"mean ΔA {statistics.fmean(s['dA'] for s in sel):+.2f} points, "
-                f"mean Drop vs Freeze ΔT {nanmean(s['dF'] for s in sel):.1f} % "
-                f"({len(sel)} configurations)"
-            )
+    sel = [s for s in summary if s["family"] != "timr" and s["tier"] != "full"]
+    if sel:
+        parts.append(headline("VGG + ResNet (sized-down widths)", sel))
     parts += ["## Median-rule ablation (same SGD runs)", ablation_table(out, configs)]
     parts += ["## Feature cache (drop) vs the frozen forward it replaces (freeze)",
               cache_table(out, configs, rule)]  # fmt: skip
