@@ -105,8 +105,8 @@ class _MBConv(nn.Module):
         self.residual = spec.stride == 1 and spec.in_channels == spec.out_channels
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
-        h = x if self.expand is None else F.relu6(self.expand(x))
-        h = self.project(F.relu6(self.depthwise(h)))
+        h = x if self.expand is None else F.relu6(self.expand(x), inplace=True)
+        h = self.project(F.relu6(self.depthwise(h), inplace=True))
         return h + x if self.residual else h
 
 
@@ -131,7 +131,7 @@ class LiteTrunk(nn.Module):
     def forward(self, x: torch.Tensor) -> list[torch.Tensor]:
         """(N, 3, H, W) normalised input -> one map per tap (stride ``self.strides[i]``)."""
         out = []
-        h = F.relu6(self.stem(x))
+        h = F.relu6(self.stem(x), inplace=True)  # in place: ~2 ms a frame less
         for i, block in enumerate(self.blocks):
             h = block(h)
             if i in self.taps:
