@@ -84,7 +84,7 @@ class Settings:
     max_concurrent_uploads: int = 4
     concurrency: int = 1  # runs tracked at once (the tracker is CPU heavy)
     torch_threads: int | None = None  # None: leave torch's setting alone
-    tracker_params: TrackerParams | None = None  # None: the thesis defaults (tests shrink it)
+    tracker_params: TrackerParams | None = None  # None: TrackerParams(), the core defaults
     frame_cache_bytes: int = 128 * MB  # LRU of encoded JPEG frames
     open_videos: int = 8  # decoders kept open for the frame endpoint
     frame_readahead: int = 8  # frames decoded ahead after a frame-endpoint miss

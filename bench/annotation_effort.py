@@ -8,8 +8,8 @@ track, driving a real TIMR Studio server over its REST API only.
 Sequences with ground truth are found under each ``--root`` (any layout
 :func:`tracker_core.datasets.find_sequences` reads: OTB, GOT-10k, ...). Each is uploaded as
 a zip of its frames (the files as they are, stored). Unless ``--url`` is given the script
-starts its own server (a subprocess, ``python -m uvicorn``-like, on a free loopback port,
-one torch thread, one worker, its own temporary data dir) and stops it at the end.
+starts its own server (``bench/_server.py``: a subprocess on a free loopback port, one
+torch thread, one worker, its own temporary data dir) and stops it at the end.
 
 The annotator, per sequence: it starts from the first frame's ground-truth box (counted as
 one correction, as in the calibration the issue quotes); then, repeatedly, it reads the
@@ -54,7 +54,6 @@ import io
 import json
 import math
 import os
-import socket
 import statistics
 import subprocess
 import sys
@@ -72,6 +71,7 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
+from bench._server import Server  # noqa: E402
 from tracker_core.datasets import ImageFolderFrames, Sequence, find_sequences  # noqa: E402
 
 WORKFLOWS = ("forward", "segments", "interpolate", "csrt", "review")
@@ -79,99 +79,25 @@ DETERMINISTIC = ("interpolate", "csrt")
 IOU_OK = 0.5
 POLL = 0.5  # seconds between polls of a live track (each one costs the server a little)
 
-# The tests' fast tracker settings (tests/clips.py FAST), for --fast-tracker.
-FAST_PARAMS = {
-    "init_positives": 20,
-    "init_negatives": 50,
-    "init_transform_pool": 81,
-    "init_transform_batch": 81,
-    "init_iterations": 2,
-    "n_candidates": 16,
-    "update_iterations": 1,
-    "max_iter": 3,
-    "hard_negative_pool": 32,
-    "hard_negatives": 8,
-    "init_memory_positives": 20,
-    "init_memory_negatives": 50,
-    "frame_negatives": 5,
-    "confidence_batch": 16,
-    "transform_batch": 27,
-}
-
-_SERVER = """
-import json, sys
-from pathlib import Path
-import uvicorn
-from app.main import create_app
-from app.settings import Settings
-from tracker_core.params import TrackerParams
-cfg = json.loads(sys.argv[1])
-params = cfg.pop("tracker_params")
-settings = Settings(
-    data_dir=Path(cfg.pop("data_dir")),
-    tracker_params=TrackerParams(**params) if params else None,
-    **cfg,
-)
-uvicorn.run(create_app(settings), host="127.0.0.1", port=settings.port, log_level="warning")
-"""
-
-
 # --------------------------------------------------------------------------- server
-
-
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
 
 
 @contextmanager
 def own_server(fast: bool, log_path: Path | None = None) -> Iterator[str]:
-    """A fresh server in a subprocess (its own data dir); yields its base URL."""
-    with tempfile.TemporaryDirectory(prefix="timr-effort-") as tmp:
-        port = _free_port()
-        cfg = {
-            "data_dir": tmp,
-            "port": port,
-            "tracker_params": FAST_PARAMS if fast else None,
-            "torch_threads": 1,
-            "concurrency": 1,
-            "seed_demo": False,
-            "viser_port": 0,
-            "max_upload_bytes": 2000 * 1024 * 1024,
-        }
-        env = {**os.environ, "OMP_NUM_THREADS": "1", "TIMR_VISER_PORT": "0"}
-        log = open(log_path or os.devnull, "w")  # noqa: SIM115  (closed below)
-        proc = subprocess.Popen(
-            [sys.executable, "-c", _SERVER, json.dumps(cfg)],
-            cwd=ROOT,
-            env=env,
-            stdout=log,
-            stderr=subprocess.STDOUT,
-        )
-        url = f"http://127.0.0.1:{port}"
-        try:
-            deadline = time.monotonic() + 600  # a loaded machine starts slowly
-            while True:
-                if proc.poll() is not None:
-                    raise RuntimeError(f"the server exited ({proc.returncode}); see {log_path}")
-                try:
-                    if httpx.get(f"{url}/api/health", timeout=2).status_code == 200:
-                        break
-                except httpx.HTTPError:
-                    pass
-                if time.monotonic() > deadline:
-                    raise RuntimeError("the server did not start in 600 s")
-                time.sleep(POLL)
-            yield url
-        finally:
-            proc.terminate()
-            try:
-                proc.wait(60)
-            except subprocess.TimeoutExpired:
-                proc.kill()
-                proc.wait()
-            log.close()
+    """A fresh server in a subprocess (its own data dir, one worker); yields its base URL."""
+    with (
+        tempfile.TemporaryDirectory(prefix="timr-effort-") as tmp,
+        open(log_path or os.devnull, "w") as log,
+        Server(
+            Path(tmp),
+            fast,
+            log=log,
+            concurrency=1,
+            viser_port=0,
+            max_upload_bytes=2000 * 1024 * 1024,
+        ) as server,
+    ):
+        yield server.base
 
 
 # --------------------------------------------------------------------------- helpers
@@ -543,7 +469,7 @@ def main(argv: list[str] | None = None) -> int:
             results[wf] = body["sequences"]
     meta = {
         "commit": _git_commit(),
-        "tracker": "fast (tests/clips.py FAST)" if args.fast_tracker else "thesis parameters",
+        "tracker": "fast (tests/clips.py FAST)" if args.fast_tracker else "TrackerParams()",
         "iou_threshold": IOU_OK,
         "review_budget_per_100": args.review_budget,
         "first_box_counts": True,

@@ -21,12 +21,9 @@ Prints a table. Not part of the tests.
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import random
-import socket
 import statistics
-import subprocess
 import sys
 import tempfile
 import threading
@@ -40,51 +37,10 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
+from bench import _server  # noqa: E402
 from tracker_core.synthetic import SyntheticConfig, make_sequence, write_video  # noqa: E402
 
 MB = 1024 * 1024
-# The tracker with far less work per frame (the app tests use the same): for event rates
-# that are not all tracker time.
-FAST_PARAMS = {
-    "init_positives": 20,
-    "init_negatives": 50,
-    "init_transform_pool": 81,
-    "init_transform_batch": 81,
-    "init_iterations": 2,
-    "n_candidates": 16,
-    "update_iterations": 1,
-    "max_iter": 3,
-    "hard_negative_pool": 32,
-    "hard_negatives": 8,
-    "init_memory_positives": 20,
-    "init_memory_negatives": 50,
-    "frame_negatives": 5,
-    "confidence_batch": 16,
-    "transform_batch": 27,
-}
-
-_SERVER = """
-import json, sys
-from pathlib import Path
-import uvicorn
-from app.main import create_app
-from app.settings import Settings
-from tracker_core.params import TrackerParams
-cfg = json.loads(sys.argv[1])
-params = cfg.pop("tracker_params")
-settings = Settings(
-    data_dir=Path(cfg.pop("data_dir")),
-    tracker_params=TrackerParams(**params) if params else None,
-    **cfg,
-)
-uvicorn.run(create_app(settings), host="127.0.0.1", port=settings.port, log_level="warning")
-"""
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
 
 
 def memory(pid: int) -> dict[str, float]:
@@ -97,39 +53,14 @@ def memory(pid: int) -> dict[str, float]:
     return out
 
 
-class Server:
+class Server(_server.Server):
     def __init__(self, data_dir: Path, fast_tracker: bool) -> None:
-        self.port = free_port()
-        cfg = {
-            "data_dir": str(data_dir),
-            "port": self.port,
-            "seed_demo": False,
-            "max_upload_bytes": 1024 * MB,
-            "torch_threads": 1,
-            "tracker_params": FAST_PARAMS if fast_tracker else None,
-        }
-        self.proc = subprocess.Popen([sys.executable, "-c", _SERVER, json.dumps(cfg)], cwd=ROOT)
-        self.base = f"http://127.0.0.1:{self.port}"
-        deadline = time.monotonic() + 60
-        while True:
-            try:
-                if httpx.get(self.base + "/api/health", timeout=1).status_code == 200:
-                    return
-            except httpx.HTTPError:
-                pass
-            if self.proc.poll() is not None or time.monotonic() > deadline:
-                raise RuntimeError("the server did not start")
-            time.sleep(0.2)
+        # the tracker with far less work per frame (the app tests use the same): for event
+        # rates that are not all tracker time
+        super().__init__(data_dir, fast_tracker, max_upload_bytes=1024 * MB)
 
     def memory(self) -> dict[str, float]:
         return memory(self.proc.pid)
-
-    def stop(self) -> None:
-        self.proc.terminate()
-        try:
-            self.proc.wait(30)
-        except subprocess.TimeoutExpired:
-            self.proc.kill()
 
 
 # --------------------------------------------------------------------------- inputs
@@ -376,7 +307,7 @@ def main() -> int:
     print()
     print(table(frames, ["what", "requests", "median_ms", "p95_ms", "req/s", "note"]))
     print(f"\nserver RSS at the end: {final['VmRSS']:.0f} MB (peak {final['VmHWM']:.0f} MB)")
-    tracker = "reduced (--fast-tracker)" if args.fast_tracker else "default (thesis) parameters"
+    tracker = "reduced (--fast-tracker)" if args.fast_tracker else "TrackerParams() defaults"
     print(f"tracker: {tracker}, 1 torch thread; cpus: {os.cpu_count()}")
     return 0
 

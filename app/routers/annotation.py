@@ -5,7 +5,7 @@ list. See :mod:`app.annotation.manager`; the merged track is ``GET /api/videos/{
 
 from __future__ import annotations
 
-from typing import Annotated, Any
+from typing import Annotated, Any, Literal
 
 from fastapi import APIRouter, Path, Query
 
@@ -73,12 +73,18 @@ def _segment_out(st: m.SegmentState) -> SegmentOut:
     )
 
 
-def _states(services: Services, video: VideoRecord, only: list[SegmentRecord] | None = None):
+def _states(
+    services: Services, video: VideoRecord, only: list[SegmentRecord] | None = None
+) -> list[m.SegmentState]:
     states = m.segment_states(services, video)
     if only is not None:
         ids = {s.id for s in only}
         states = [s for s in states if s.segment.id in ids]
     return states
+
+
+def _one_out(services: Services, video: VideoRecord, seg: SegmentRecord) -> SegmentOut:
+    return _segment_out(_states(services, video, [seg])[0])
 
 
 def _edit_out(
@@ -92,17 +98,31 @@ def _edit_out(
     )
 
 
+def _require_workflow(services: Services, video: VideoRecord) -> WorkflowRecord:
+    wf = m.get_workflow(services, video)
+    if wf is None:
+        raise ApiError(404, f"video {video.id} is not in the segment workflow yet")
+    return wf
+
+
+def _require_segment(
+    services: Services, video_id: str, segment_id: str
+) -> tuple[VideoRecord, SegmentRecord]:
+    video = require_video(services, video_id)
+    return video, m.require_segment(services, video, segment_id)
+
+
+def _busy(states: list[m.SegmentState]) -> bool:
+    return any(s.state in ("queued", "running") for s in states)
+
+
 # --------------------------------------------------------------------------- workflow
 
 
 @router.get("/{video_id}/workflow", response_model=WorkflowOut, responses=_ERRORS)
 def get_workflow(video_id: VideoId, services: ServicesDep) -> WorkflowOut:
     """The video's workflow settings and revision (404 until it has one)."""
-    video = require_video(services, video_id)
-    wf = m.get_workflow(services, video)
-    if wf is None:
-        raise ApiError(404, f"video {video_id} is not in the segment workflow yet")
-    return _workflow_out(wf)
+    return _workflow_out(_require_workflow(services, require_video(services, video_id)))
 
 
 @router.put("/{video_id}/workflow", response_model=WorkflowOut, responses=_ERRORS)
@@ -169,13 +189,6 @@ async def delete_keyframe(
 # --------------------------------------------------------------------------- segments
 
 
-def _require_workflow(services: Services, video: VideoRecord) -> WorkflowRecord:
-    wf = m.get_workflow(services, video)
-    if wf is None:
-        raise ApiError(404, f"video {video.id} is not in the segment workflow yet")
-    return wf
-
-
 @router.get("/{video_id}/segments", response_model=SegmentsOut, responses=_ERRORS)
 def list_segments(video_id: VideoId, services: ServicesDep) -> SegmentsOut:
     """The segments (frames between keyframes), their method, tracker, runs and state."""
@@ -185,7 +198,7 @@ def list_segments(video_id: VideoId, services: ServicesDep) -> SegmentsOut:
     return SegmentsOut(
         video_id=video.id,
         revision=0 if wf is None else wf.revision,
-        busy=any(s.state in ("queued", "running") for s in states),
+        busy=_busy(states),
         segments=[_segment_out(s) for s in states],
     )
 
@@ -200,22 +213,7 @@ async def patch_segment(
     with services.annotation.editing(video.id):
         wf = _require_workflow(services, video)
         fresh = m.set_segment(services, video, wf, segment_id, body.method, body.tracker)
-    return _segment_out(_states(services, video, [fresh])[0])
-
-
-@router.post(
-    "/{video_id}/segments/{segment_id}/cancel", response_model=SegmentOut, responses=_ERRORS
-)
-async def cancel_segment(
-    video_id: VideoId, segment_id: SegmentId, services: ServicesDep
-) -> SegmentOut:
-    """Stop the segment's queued or running passes (``.../resume`` continues them)."""
-    video = require_video(services, video_id)
-    seg = m.require_segment(services, video, segment_id)
-    for run_id in (seg.forward_run, seg.backward_run):
-        if run_id is not None:
-            services.runs.request_stop(run_id, "cancel")
-    return _segment_out(_states(services, video, [seg])[0])
+    return _one_out(services, video, fresh)
 
 
 @router.post("/{video_id}/segments/resume", response_model=SegmentsOut, responses=_ERRORS)
@@ -228,15 +226,24 @@ async def resume_segments(video_id: VideoId, services: ServicesDep) -> SegmentsO
 
 
 @router.post(
-    "/{video_id}/segments/{segment_id}/resume", response_model=SegmentOut, responses=_ERRORS
+    "/{video_id}/segments/{segment_id}/{action}", response_model=SegmentOut, responses=_ERRORS
 )
-async def resume_segment(
-    video_id: VideoId, segment_id: SegmentId, services: ServicesDep
+async def segment_action(
+    video_id: VideoId,
+    segment_id: SegmentId,
+    action: Annotated[Literal["cancel", "resume"], Path()],
+    services: ServicesDep,
 ) -> SegmentOut:
-    video = require_video(services, video_id)
-    seg = m.require_segment(services, video, segment_id)
-    await _resume(services, _states(services, video, [seg]))
-    return _segment_out(_states(services, video, [seg])[0])
+    """``cancel``: stop the segment's queued or running passes; ``resume``: continue the
+    ones a cancel stopped or a restart interrupted (each from its last traced frame)."""
+    video, seg = _require_segment(services, video_id, segment_id)
+    if action == "cancel":
+        for run_id in (seg.forward_run, seg.backward_run):
+            if run_id is not None:
+                services.runs.request_stop(run_id, "cancel")
+    else:
+        await _resume(services, _states(services, video, [seg]))
+    return _one_out(services, video, seg)
 
 
 async def _resume(services: Services, states: list[m.SegmentState]) -> None:
@@ -261,11 +268,10 @@ def get_review(
     video = require_video(services, video_id)
     wf = _require_workflow(services, video)
     items = m.review(services, video)[:limit]
-    states = m.segment_states(services, video)
     return ReviewOut(
         video_id=video.id,
         revision=wf.revision,
-        busy=any(s.state in ("queued", "running") for s in states),
+        busy=_busy(m.segment_states(services, video)),
         items=[
             ReviewItemOut(
                 frame=i.frame,

@@ -221,13 +221,18 @@ def test_review_list_and_accept(tmp_path, clip):
         assert top not in [i["frame"] for i in after]
 
 
+def _one_segment(client, data: bytes, gt) -> tuple[str, dict]:
+    """A new video with keyframes on its first and last frames: (its id, the segment)."""
+    vid = upload(client, data).json()["id"]
+    client.post(f"/api/videos/{vid}/keyframes", json={"frame": 0, "box": _gt(gt, 0)})
+    r = client.post(f"/api/videos/{vid}/keyframes", json={"frame": N - 1, "box": _gt(gt, N - 1)})
+    return vid, r.json()["retracked"][0]
+
+
 def test_restart_in_the_middle_of_a_retrack(tmp_path, clip):
     data, gt = clip
     with running_app(tmp_path) as client:
-        vid = upload(client, data).json()["id"]
-        client.post(f"/api/videos/{vid}/keyframes", json={"frame": 0, "box": _gt(gt, 0)})
-        r = client.post(f"/api/videos/{vid}/keyframes", json={"frame": 29, "box": _gt(gt, 29)})
-        seg = r.json()["retracked"][0]
+        vid, seg = _one_segment(client, data, gt)
         deadline = time.monotonic() + 60
         while client.get(f"/api/runs/{seg['forward_run']}").json()["frames_done"] < 3:
             assert time.monotonic() < deadline
@@ -246,6 +251,30 @@ def test_restart_in_the_middle_of_a_retrack(tmp_path, clip):
         assert done["segments"][0]["id"] == seg["id"]
         fwd = client.get(f"/api/runs/{seg['forward_run']}").json()
         assert fwd["resumed_at"] and fwd["status"] == "done"
+        track = client.get(f"/api/videos/{vid}/track?format=json").json()["track"]
+        assert [e["frame"] for e in track] == list(range(N))
+
+
+def test_cancel_and_resume_one_segment(tmp_path, clip):
+    data, gt = clip
+    with running_app(tmp_path) as client:
+        vid, seg = _one_segment(client, data, gt)
+        url = f"/api/videos/{vid}/segments/{seg['id']}"
+        r = client.post(f"{url}/cancel")
+        assert r.status_code == 200, r.text
+        deadline = time.monotonic() + 60
+        while (state := client.get(f"/api/videos/{vid}/segments").json()["segments"][0])[
+            "state"
+        ] != "cancelled":
+            assert time.monotonic() < deadline, state
+            time.sleep(0.02)
+        assert state["frames_done"] < state["frames_total"]
+        assert client.post(f"{url}/restart").status_code == 422
+        assert client.post(f"/api/videos/{vid}/segments/{'0' * 16}/cancel").status_code == 404
+        r = client.post(f"{url}/resume")
+        assert r.status_code == 200 and r.json()["id"] == seg["id"], r.text
+        done = wait_idle(client, vid, 300)
+        assert done["segments"][0]["state"] == "done", done
         track = client.get(f"/api/videos/{vid}/track?format=json").json()["track"]
         assert [e["frame"] for e in track] == list(range(N))
 

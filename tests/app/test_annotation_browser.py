@@ -8,13 +8,15 @@ either is missing). Screenshot: ``$TIMR_TEST_ARTIFACTS/annotation_review.png``."
 from __future__ import annotations
 
 import os
+import socket
 import time
+from collections.abc import Callable, Iterator
 from pathlib import Path
 
 import httpx
 import pytest
 
-from tests.app.helpers import app_settings, serve
+from tests.app.helpers import app_settings, running_app, serve, upload
 from tests.browser import CHROMIUM, FLAGS, MISSING
 from tracker_core.synthetic import SyntheticConfig, make_sequence, write_video
 
@@ -22,141 +24,131 @@ ARTIFACTS = Path(os.environ.get("TIMR_TEST_ARTIFACTS", "out/test-artifacts"))
 N = 24
 
 
-def test_review_panel_keyframe_jump_and_accept(tmp_path):
+@pytest.fixture
+def browser() -> Iterator[object]:
+    """Headless Debian Chromium through playwright (skipped when either is missing)."""
     if not CHROMIUM.exists():
         pytest.skip(MISSING)
     playwright = pytest.importorskip("playwright.sync_api", reason="needs playwright")
+    with playwright.sync_playwright() as pw:
+        browser = pw.chromium.launch(executable_path=str(CHROMIUM), args=FLAGS)
+        try:
+            yield browser
+        finally:
+            browser.close()
+
+
+def _clip(tmp_path: Path, seed: int) -> tuple[bytes, list[list[float]]]:
+    """An N-frame 640x480 H.264 clip and its ground truth."""
     seq = make_sequence(
-        SyntheticConfig(width=640, height=480, n_frames=N, seed=7, target_size=(60.0, 110.0))
+        SyntheticConfig(width=640, height=480, n_frames=N, seed=seed, target_size=(60.0, 110.0))
     )
     path = tmp_path / "clip.mp4"
     write_video(seq.frames, path, fps=25.0)
-    gt = [[float(v) for v in row] for row in seq.groundtruth]
+    return path.read_bytes(), [[float(v) for v in row] for row in seq.groundtruth]
+
+
+def _wait_idle(get: Callable[[str], httpx.Response], vid: str) -> None:
+    deadline = time.monotonic() + 300  # a loaded machine
+    while get(f"/api/videos/{vid}/segments").json()["busy"]:
+        assert time.monotonic() < deadline
+        time.sleep(0.1)
+
+
+def _wait_keyframe(get: Callable[[str], httpx.Response], vid: str, frame: int) -> None:
+    deadline = time.monotonic() + 120
+    while frame not in [k["frame"] for k in get(f"/api/videos/{vid}/keyframes").json()]:
+        assert time.monotonic() < deadline, "accept did not make a keyframe"
+        time.sleep(0.1)
+
+
+def test_review_panel_keyframe_jump_and_accept(tmp_path, browser):
+    data, gt = _clip(tmp_path, seed=7)
     with (
         serve(app_settings(tmp_path / "data")) as base,
         httpx.Client(base_url=base, timeout=60) as http,
     ):
-        vid = http.post(
-            "/api/videos?wait=true", files={"file": ("clip.mp4", path.read_bytes())}
-        ).json()["id"]
-        with playwright.sync_playwright() as pw:
-            browser = pw.chromium.launch(executable_path=str(CHROMIUM), args=FLAGS)
-            try:
-                page = browser.new_page(viewport={"width": 1280, "height": 1000})
-                errors: list[str] = []
-                page.on("pageerror", lambda e: errors.append(str(e)))
-                page.goto(base + "/")
-                page.wait_for_selector("#review-section:not([hidden])", timeout=120_000)
-                page.select_option("#wf-tracker", "csrt")
-                for key, value in zip(("x", "y", "w", "h"), gt[0], strict=True):
-                    page.fill(f"#box-{key}", str(value))
-                page.click("#add-keyframe")
-                page.wait_for_function(
-                    "document.querySelector('#segments tbody') && "
-                    "document.querySelector('#segments tbody').textContent.includes('done')",
-                    timeout=300_000,
-                )
-                assert "csrt" in page.inner_text("#segments tbody")
-                # A wrong keyframe on the last frame makes the passes disagree before it.
-                wrong = [20.0, 20.0, 60.0, 110.0]
-                r = http.post(f"/api/videos/{vid}/keyframes", json={"frame": N - 1, "box": wrong})
-                assert r.status_code == 201
-                deadline = time.monotonic() + 300  # a loaded machine
-                while http.get(f"/api/videos/{vid}/segments").json()["busy"]:
-                    assert time.monotonic() < deadline
-                    time.sleep(0.1)
-                items = http.get(f"/api/videos/{vid}/review").json()["items"]
-                assert items, "the disagreement should be listed"
-                frame = items[0]["frame"]
-                # the page polls every second: it lists the same top frame once it has
-                # seen the finished segments
-                page.wait_for_function(
-                    "(f) => { const li = document.querySelector('#review-list li[data-frame]');"
-                    " return li && li.dataset.frame === String(f); }",
-                    arg=frame,
-                    timeout=120_000,
-                )
-                first = page.locator("#review-list li[data-frame]").first
-                first.locator("a").click()  # one click jumps there
-                page.wait_for_function(
-                    f"document.getElementById('frame-label').textContent.startsWith('{frame} /')",
-                    timeout=120_000,
-                )
-                ARTIFACTS.mkdir(parents=True, exist_ok=True)
-                page.screenshot(path=str(ARTIFACTS / "annotation_review.png"), full_page=True)
-                first.locator("button").click()  # accept: a keyframe
-                deadline = time.monotonic() + 120
-                while frame not in [
-                    k["frame"] for k in http.get(f"/api/videos/{vid}/keyframes").json()
-                ]:
-                    assert time.monotonic() < deadline, "accept did not make a keyframe"
-                    time.sleep(0.1)
-                page.wait_for_function(
-                    "document.getElementById('review-status').textContent.includes('accepted')",
-                    timeout=120_000,
-                )
-                assert not errors, errors
-            finally:
-                browser.close()
+        vid = http.post("/api/videos?wait=true", files={"file": ("clip.mp4", data)}).json()["id"]
+        page = browser.new_page(viewport={"width": 1280, "height": 1000})
+        errors: list[str] = []
+        page.on("pageerror", lambda e: errors.append(str(e)))
+        page.goto(base + "/")
+        page.wait_for_selector("#review-section:not([hidden])", timeout=120_000)
+        page.select_option("#wf-tracker", "csrt")
+        for key, value in zip(("x", "y", "w", "h"), gt[0], strict=True):
+            page.fill(f"#box-{key}", str(value))
+        page.click("#add-keyframe")
+        page.wait_for_function(
+            "document.querySelector('#segments tbody') && "
+            "document.querySelector('#segments tbody').textContent.includes('done')",
+            timeout=300_000,
+        )
+        assert "csrt" in page.inner_text("#segments tbody")
+        # A wrong keyframe on the last frame makes the passes disagree before it.
+        wrong = [20.0, 20.0, 60.0, 110.0]
+        r = http.post(f"/api/videos/{vid}/keyframes", json={"frame": N - 1, "box": wrong})
+        assert r.status_code == 201
+        _wait_idle(http.get, vid)
+        items = http.get(f"/api/videos/{vid}/review").json()["items"]
+        assert items, "the disagreement should be listed"
+        frame = items[0]["frame"]
+        # the page polls every second: it lists the same top frame once it has
+        # seen the finished segments
+        page.wait_for_function(
+            "(f) => { const li = document.querySelector('#review-list li[data-frame]');"
+            " return li && li.dataset.frame === String(f); }",
+            arg=frame,
+            timeout=120_000,
+        )
+        first = page.locator("#review-list li[data-frame]").first
+        first.locator("a").click()  # one click jumps there
+        page.wait_for_function(
+            f"document.getElementById('frame-label').textContent.startsWith('{frame} /')",
+            timeout=120_000,
+        )
+        ARTIFACTS.mkdir(parents=True, exist_ok=True)
+        page.screenshot(path=str(ARTIFACTS / "annotation_review.png"), full_page=True)
+        first.locator("button").click()  # accept: a keyframe
+        _wait_keyframe(http.get, vid, frame)
+        page.wait_for_function(
+            "document.getElementById('review-status').textContent.includes('accepted')",
+            timeout=120_000,
+        )
+        assert not errors, errors
 
 
-def test_debugger_review_folder_jumps_and_accepts(tmp_path):
+def test_debugger_review_folder_jumps_and_accepts(tmp_path, browser):
     """The debugger's "Review list" folder: one button per review item; a click jumps the
     tab to that frame, "Accept this frame" stores it as a keyframe."""
-    if not CHROMIUM.exists():
-        pytest.skip(MISSING)
-    playwright = pytest.importorskip("playwright.sync_api", reason="needs playwright")
-    import socket
-
-    from tests.app.helpers import running_app, upload
-
-    seq = make_sequence(
-        SyntheticConfig(width=640, height=480, n_frames=N, seed=8, target_size=(60.0, 110.0))
-    )
-    path = tmp_path / "clip.mp4"
-    write_video(seq.frames, path, fps=25.0)
-    gt = [float(v) for v in seq.groundtruth[0]]
+    data, gt = _clip(tmp_path, seed=8)
     with socket.socket() as sock:
         sock.bind(("127.0.0.1", 0))
         port = int(sock.getsockname()[1])
     with running_app(tmp_path / "data", viser_port=port) as client:
-        vid = upload(client, path.read_bytes()).json()["id"]
+        vid = upload(client, data).json()["id"]
         client.put(f"/api/videos/{vid}/workflow", json={"tracker": "csrt"})
-        client.post(f"/api/videos/{vid}/keyframes", json={"frame": 0, "box": gt})
+        client.post(f"/api/videos/{vid}/keyframes", json={"frame": 0, "box": gt[0]})
         client.post(
             f"/api/videos/{vid}/keyframes", json={"frame": N - 1, "box": [20.0, 20.0, 60.0, 110.0]}
         )
-        deadline = time.monotonic() + 300  # a loaded machine
-        while client.get(f"/api/videos/{vid}/segments").json()["busy"]:
-            assert time.monotonic() < deadline
-            time.sleep(0.1)
+        _wait_idle(client.get, vid)
         items = client.get(f"/api/videos/{vid}/review").json()["items"]
         assert items
         debugger = client.app.state.debugger
-        with playwright.sync_playwright() as pw:
-            browser = pw.chromium.launch(executable_path=str(CHROMIUM), args=FLAGS)
-            try:
-                page = browser.new_page(viewport={"width": 1280, "height": 900})
-                page.goto(debugger.url)
-                top = items[0]
-                label = f"{top['frame']}: {top['score']:.2f} · {', '.join(top['reasons'])}"
-                button = page.get_by_role("button", name=label)
-                button.wait_for(timeout=300_000)
-                page.get_by_text("most suspicious first").first.wait_for(timeout=120_000)
-                button.click(timeout=120_000)
-                deadline = time.monotonic() + 120
-                session = debugger.session_list()[0]
-                while session.frame != top["frame"]:
-                    assert time.monotonic() < deadline, "the click did not jump to the frame"
-                    time.sleep(0.05)
-                ARTIFACTS.mkdir(parents=True, exist_ok=True)
-                page.screenshot(path=str(ARTIFACTS / "annotation_review_debugger.png"))
-                page.get_by_role("button", name="Accept this frame").click(timeout=120_000)
-                deadline = time.monotonic() + 120
-                while top["frame"] not in [
-                    k["frame"] for k in client.get(f"/api/videos/{vid}/keyframes").json()
-                ]:
-                    assert time.monotonic() < deadline, "accept did not make a keyframe"
-                    time.sleep(0.1)
-            finally:
-                browser.close()
+        page = browser.new_page(viewport={"width": 1280, "height": 900})
+        page.goto(debugger.url)
+        top = items[0]
+        label = f"{top['frame']}: {top['score']:.2f} · {', '.join(top['reasons'])}"
+        button = page.get_by_role("button", name=label)
+        button.wait_for(timeout=300_000)
+        page.get_by_text("most suspicious first").first.wait_for(timeout=120_000)
+        button.click(timeout=120_000)
+        deadline = time.monotonic() + 120
+        session = debugger.session_list()[0]
+        while session.frame != top["frame"]:
+            assert time.monotonic() < deadline, "the click did not jump to the frame"
+            time.sleep(0.05)
+        ARTIFACTS.mkdir(parents=True, exist_ok=True)
+        page.screenshot(path=str(ARTIFACTS / "annotation_review_debugger.png"))
+        page.get_by_role("button", name="Accept this frame").click(timeout=120_000)
+        _wait_keyframe(client.get, vid, top["frame"])
