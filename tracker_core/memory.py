@@ -77,25 +77,40 @@ class Memory:
                 self._frames[i] = samples
                 return
 
+    def frames(self) -> tuple[FrameSamples, ...]:
+        """The frames held now (immutable: an update on another thread may read them)."""
+        return tuple(self._frames)
+
     def collect(self) -> SampleSet:
-        frames = list(self._frames)
+        return collect(self.frames())
 
-        def cat(xs: list[torch.Tensor], tail: tuple[int, ...]) -> torch.Tensor:
-            # kept in fp16: an update reads a few hundred rows of up to ~30k (the caller
-            # converts those), and a float copy of everything cost more than the update
-            xs = [x for x in xs if len(x)]
-            return torch.cat(xs) if xs else torch.empty((0, *tail), dtype=torch.float16)
 
-        labels = [f.transform_labels for f in frames if len(f.transform_labels)]
-        return SampleSet(
-            transform_features=cat([f.transform_features for f in frames], (512, 3, 3)),
-            transform_labels=torch.cat(labels)
-            if labels
-            else torch.empty((0, 1), dtype=torch.int64),
-            positives=cat([f.positives for f in frames], (512, 3, 3)),
-            negatives=cat([f.negatives for f in frames], (512, 3, 3)),
-            frames=len(frames),
-        )
+def sample_counts(frames: tuple[FrameSamples, ...]) -> tuple[int, int, int]:
+    """(transformation samples, positives, negatives) that ``collect(frames)`` holds."""
+    return (
+        sum(len(f.transform_features) for f in frames),
+        sum(len(f.positives) for f in frames),
+        sum(len(f.negatives) for f in frames),
+    )
+
+
+def collect(frames: tuple[FrameSamples, ...]) -> SampleSet:
+    """The frames' samples concatenated for an update."""
+
+    def cat(xs: list[torch.Tensor], tail: tuple[int, ...]) -> torch.Tensor:
+        # kept in fp16: an update reads a few hundred rows of up to ~30k (the caller
+        # converts those), and a float copy of everything cost more than the update
+        xs = [x for x in xs if len(x)]
+        return torch.cat(xs) if xs else torch.empty((0, *tail), dtype=torch.float16)
+
+    labels = [f.transform_labels for f in frames if len(f.transform_labels)]
+    return SampleSet(
+        transform_features=cat([f.transform_features for f in frames], (512, 3, 3)),
+        transform_labels=torch.cat(labels) if labels else torch.empty((0, 1), dtype=torch.int64),
+        positives=cat([f.positives for f in frames], (512, 3, 3)),
+        negatives=cat([f.negatives for f in frames], (512, 3, 3)),
+        frames=len(frames),
+    )
 
 
 class Memories:

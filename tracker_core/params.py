@@ -74,6 +74,11 @@ class TrackerParams:
     # the Confidence-Net scores everything ~0 and re-detection cannot recover; >1 updates
     # on the first failed frame of a streak and then once every this many.
     failure_update_gap: int = 1
+    # ours (speed): >0 trains every online update on a second thread, on a copy of conv4-fc9,
+    # while tracking goes on with the current weights; a periodic update's weights take over
+    # this many frames after its memory was collected, a failure update's on the next frame
+    # (the weights it would have had in Algorithm 1). 0: each update runs on its frame.
+    update_lag: int = 0
     update_iterations: int = 10  # 10 iterations per update
     transform_batch: int = 81  # balanced 81-sample Transformation-Net batches
     confidence_batch: int = 64  # 64-sample Confidence-Net batches ...
@@ -113,6 +118,8 @@ class TrackerParams:
             raise ValueError("confidence_threshold must be in (0, 1)")
         if self.proposals < 0 or (self.proposals and not 1 <= self.proposal_top <= self.proposals):
             raise ValueError("proposals must be >= 0 and 1 <= proposal_top <= proposals")
+        if self.update_lag < 0:
+            raise ValueError("update_lag must be >= 0")
         if self.failure_update_gap < 1:
             raise ValueError("failure_update_gap must be >= 1")
         if self.hard_negative_rescore < 1 or self.init_hard_negative_rescore < 1:

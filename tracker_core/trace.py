@@ -101,7 +101,11 @@ class UpdateTrace:
     negatives: int
     transform_losses: tuple[float, ...]  # one per iteration
     confidence_losses: tuple[float, ...]
-    seconds: float
+    seconds: float  # training time (on the update thread when lag_frames > 0)
+    # frames from the one whose memory it trained on to the one this trace is on, where its
+    # weights took over (at the frame's start; at its end when another update was due);
+    # 0: trained on this frame, as in Algorithm 1 (TrackerParams.update_lag)
+    lag_frames: int = 0
 
     def to_json(self) -> dict[str, Any]:
         d = dataclasses.asdict(self)
@@ -126,7 +130,7 @@ class Timings:
     refine: float = 0.0  # head passes of the refinement loop
     redetect: float = 0.0
     memory: float = 0.0  # drawing and storing samples
-    update: float = 0.0
+    update: float = 0.0  # the frame's own wait for an update (training on this thread, or a join)
     total: float = 0.0
 
 

@@ -26,11 +26,19 @@ Choices where Algorithm 1 is silent (all in :class:`~tracker_core.params.Tracker
   are picked from each iteration's own pool, but the pools of an update are scored
   together with the update's starting weights (``hard_negative_rescore``; the first frame,
   whose heads start random, rescores every iteration): one eval pass instead of ten.
+* With ``update_lag > 0`` (ours, for speed) updates train a copy of conv4-fc9 on a second
+  thread while tracking goes on; the trained weights replace the tracking ones at a fixed
+  frame (never a timing-dependent one), so a seed still gives the same boxes. The update's
+  trace is on the frame where its weights took over (``UpdateTrace.lag_frames``).
 """
 
 from __future__ import annotations
 
+import copy
+import dataclasses
+import threading
 import time
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
@@ -41,7 +49,7 @@ from tracker_core import actions as act
 from tracker_core import sampling
 from tracker_core.backbones import FeatureMaps
 from tracker_core.boxes import Box, clip_cxcywh
-from tracker_core.memory import FrameSamples, Memories, SampleSet
+from tracker_core.memory import FrameSamples, Memories, SampleSet, collect, sample_counts
 from tracker_core.network import TIMRNet
 from tracker_core.params import TrackerParams
 from tracker_core.patches import SearchRegion, as_rgb, region_around
@@ -53,6 +61,43 @@ from tracker_core.trace import (
     UpdateReason,
     UpdateTrace,
 )
+
+_Draw = tuple[torch.Tensor, torch.Tensor, torch.Tensor]  # transformation, positive, pool rows
+
+
+class _PendingUpdate:
+    """An online update training on its own thread until ``wait`` joins it."""
+
+    def __init__(self, train: Callable[[], UpdateTrace], started: int, apply_at: int) -> None:
+        self.started = started  # the frame whose memory it trains on
+        self.apply_at = apply_at  # the frame whose tracking uses the trained weights
+        self._result: UpdateTrace | None = None
+        self._error: BaseException | None = None
+        # not a daemon: an interpreter exiting with an update in flight waits for it (< 1 s)
+        # instead of killing a thread inside torch (which aborts the process)
+        self._thread = threading.Thread(target=self._run, args=(train,), name="timr-update")
+        self._thread.start()
+
+    def _run(self, train: Callable[[], UpdateTrace]) -> None:
+        try:
+            self._result = train()
+        except BaseException as exc:  # re-raised on the tracking thread by wait()
+            self._error = exc
+
+    def wait(self, index: int) -> UpdateTrace:
+        """Join; -> the update's trace for frame ``index`` (where its weights take over)."""
+        self._thread.join()
+        if self._error is not None:
+            raise self._error
+        assert self._result is not None
+        return dataclasses.replace(self._result, lag_frames=index - self.started)
+
+
+def _training_copy(net: TIMRNet) -> TIMRNet:
+    """A copy of ``net`` that shares its frozen trunk, for training on another thread."""
+    memo: dict[int, object] = {id(net.backbone): net.backbone}
+    memo[id(net.dropout_generator)] = net.dropout_generator
+    return copy.deepcopy(net, memo)
 
 
 @dataclass
@@ -75,11 +120,15 @@ class TIMRTracker:
                 f"params mode {self.params.mode!r} != network mode {net.config.mode!r}"
             )
         self.net = net
+        # what online updates train: ``net`` itself, or (update_lag > 0) a copy trained on the
+        # update thread whose weights are copied into ``net`` when they take over
+        self._trainer = net if self.params.update_lag == 0 else _training_copy(net)
+        self._pending: _PendingUpdate | None = None
         self.seed = seed
         self._rng = np.random.default_rng(seed)
         # torch randomness of this run (fresh heads, dropout masks) from its own generator.
         self._torch_rng = torch.Generator().manual_seed(seed)
-        net.dropout_generator = self._torch_rng
+        self._trainer.dropout_generator = self._torch_rng
         self._box: np.ndarray | None = None
         self._frame_size = (0, 0)
         self._frame_index = -1
@@ -92,9 +141,12 @@ class TIMRTracker:
             self._rng,
         )
         p = self.params
-        online = net.online_parameters()
+        trainer = self._trainer
+        online = trainer.online_parameters()
         head_ids = {
-            id(q) for h in [*net.transform_heads, *net.confidence_heads] for q in h.parameters()
+            id(q)
+            for h in [*trainer.transform_heads, *trainer.confidence_heads]
+            for q in h.parameters()
         }
         body = [q for q in online if id(q) not in head_ids]
         heads = [q for q in online if id(q) in head_ids]
@@ -144,18 +196,41 @@ class TIMRTracker:
             return np.ones(len(boxes), bool)
         return ff.regions[0][0].covers(boxes, cell_stride=self.params.cell_stride)
 
-    def _set_training(self, training: bool) -> None:
+    @staticmethod
+    def _set_training(net: TIMRNet, training: bool) -> None:
         """``net.train(training)`` only on a change: the recursive call over the trunk's
         modules cost ~3 ms a frame when made before every scoring."""
-        if self.net.training != training:
-            self.net.train(training)
+        if net.training != training:
+            net.train(training)
 
     @torch.no_grad()
-    def _score(self, feats: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    def _score(
+        self, feats: torch.Tensor, net: TIMRNet | None = None
+    ) -> tuple[torch.Tensor, torch.Tensor]:
         """Eval-mode heads: (transformation probabilities, confidence = P(target))."""
-        self._set_training(False)
-        trans, conf = self.net(feats)
+        net = net or self.net
+        self._set_training(net, False)
+        trans, conf = net(feats)
         return trans.softmax(dim=-1), conf.softmax(dim=-1)[:, 1]
+
+    def _publish(self) -> None:
+        """The trainer's conv4-fc9 weights take over tracking (no-op when they are one)."""
+        if self._trainer is self.net:
+            return
+        with torch.no_grad():
+            live, trained = self.net.online_parameters(), self._trainer.online_parameters()
+            for dst, src in zip(live, trained, strict=True):
+                dst.copy_(src)
+
+    def _apply_pending(self, index: int) -> tuple[UpdateTrace, float]:
+        """Join the update in flight and track with its weights from frame ``index`` on
+        (or, at the end of a frame, from the next); -> (its trace, seconds waited)."""
+        assert self._pending is not None
+        t0 = time.perf_counter()
+        pending, self._pending = self._pending, None
+        trace = pending.wait(index)
+        self._publish()
+        return trace, time.perf_counter() - t0
 
     # ------------------------------------------------------------------ API
     def initialize(self, frame: np.ndarray, box: Box, index: int = 0) -> FrameTrace:
@@ -165,7 +240,9 @@ class TIMRTracker:
         img = as_rgb(frame)
         h, w = img.shape[:2]
         self._frame_size = (w, h)
-        self.net.reset_heads(self._torch_rng)
+        if self._pending is not None:  # re-initialised while an update was in flight
+            self._apply_pending(index)
+        self._trainer.reset_heads(self._torch_rng)
         target = clip_cxcywh(box.to_array(), w, h)[0]
         ff = _FrameFeatures(img, target, [])
         rng = self._rng
@@ -187,15 +264,16 @@ class TIMRTracker:
             frames=1,
         )
         t_mem = time.perf_counter() - t0 - ff.seconds
+        counts = (len(data.transform_features), len(data.positives), len(data.negatives))
         update = self._train(
             data,
-            p.init_iterations,
-            p.init_transform_batch,
+            self._plan(counts, p.init_iterations, p.init_transform_batch),
             self._init_opt,
             "first_frame",
             "initial",
             p.init_hard_negative_rescore,
         )
+        self._publish()
         keep = FrameSamples(
             index=index,
             transform_features=data.transform_features[: p.transform_batch].half(),
@@ -233,6 +311,10 @@ class TIMRTracker:
                 f"{self._frame_size[0]}x{self._frame_size[1]}"
             )
         index = self._frame_index + 1 if index is None else index
+        update: UpdateTrace | None = None
+        t_update = 0.0
+        if self._pending is not None and index >= self._pending.apply_at:
+            update, t_update = self._apply_pending(index)
         start = self._box.copy()
         ff = _FrameFeatures(img, start, [])
         proposals = None
@@ -276,14 +358,22 @@ class TIMRTracker:
         if not failed:
             self._failure_streak = 0
         # Lines 20-22: updates.
-        update = None
+        reason: UpdateReason | None = None
         if failed:
             self._failure_streak += 1
             # the first failure frame of a streak, then one in ``failure_update_gap``
             if (self._failure_streak - 1) % p.failure_update_gap == 0:
-                update = self._update("failure")
+                reason = "failure"
         elif index % p.update_interval == 0:
-            update = self._update("periodic")
+            reason = "periodic"
+        if reason is not None:
+            t0 = time.perf_counter()
+            if self._pending is not None:  # updates train one at a time, in order
+                assert update is None  # (one in flight was not due at this frame's start)
+                update, _ = self._apply_pending(index)
+            done = self._update(reason, index)
+            update = done or update
+            t_update += time.perf_counter() - t0
         self._box = box
         self._frame_index = index
         return FrameTrace(
@@ -302,7 +392,7 @@ class TIMRTracker:
                 refine=t_refine,
                 redetect=t_redetect,
                 memory=t_mem,
-                update=0.0 if update is None else update.seconds,
+                update=t_update,
                 total=time.perf_counter() - t_start,
             ),
         )
@@ -417,24 +507,41 @@ class TIMRTracker:
         self._trans = min(self._trans * p.candidate_trans_growth, p.candidate_trans_limit)
         return trace
 
-    def _update(self, reason: UpdateReason) -> UpdateTrace:
+    def _update(self, reason: UpdateReason, index: int) -> UpdateTrace | None:
+        """Train on a memory now (-> its trace), or start that on the update thread (-> None).
+
+        The batches are drawn here, on the tracking thread, so the run's random stream does
+        not depend on thread timing; the update thread only reads the memory's frames.
+        """
         p = self.params
-        memory = self._memories.short if reason == "failure" else self._memories.long
-        return self._train(
-            memory.collect(),
-            p.update_iterations,
-            p.transform_batch,
-            self._update_opt,
-            reason,
-            "short" if reason == "failure" else "long",
-            p.hard_negative_rescore,
-        )
+        short = reason == "failure"
+        frames = (self._memories.short if short else self._memories.long).frames()
+        draws = self._plan(sample_counts(frames), p.update_iterations, p.transform_batch)
+        memory = "short" if short else "long"
+
+        def train() -> UpdateTrace:
+            t0 = time.perf_counter()
+            data = collect(frames)
+            trace = self._train(
+                data, draws, self._update_opt, reason, memory, p.hard_negative_rescore
+            )
+            return dataclasses.replace(trace, seconds=time.perf_counter() - t0)
+
+        if p.update_lag == 0:
+            return train()
+        self._pending = _PendingUpdate(train, index, index + (1 if short else p.update_lag))
+        return None
+
+    def _plan(
+        self, counts: tuple[int, int, int], iterations: int, transform_batch: int
+    ) -> list[_Draw]:
+        """Each iteration's rows: transformation samples, positives, negatives' pool."""
+        return [self._draw_batch(*counts, transform_batch) for _ in range(iterations)]
 
     def _train(
         self,
         data: SampleSet,
-        iterations: int,
-        transform_batch: int,
+        draws: list[_Draw],
         opt: torch.optim.Optimizer,
         reason: UpdateReason,
         memory: str,
@@ -455,20 +562,20 @@ class TIMRTracker:
         c_losses: list[float] = []
         params = [q for g in opt.param_groups for q in g["params"]]
         ready = n_t > 0 and n_pos > 0 and n_neg > 0
-        draws = [self._draw_batch(n_t, n_pos, n_neg, transform_batch) for _ in range(iterations)]
+        net = self._trainer
         neg_scores = torch.empty(n_neg)
         every = max(1, rescore)
         for it, (ti, pi, pool) in enumerate(draws if ready else []):
             if it % every == 0:
                 todo = torch.unique(torch.cat([d[2] for d in draws[it : it + every]]))
-                neg_scores[todo] = self._score(data.negatives[todo].float())[1]
+                neg_scores[todo] = self._score(data.negatives[todo].float(), net)[1]
             hard = pool[neg_scores[pool].topk(min(p.hard_negatives, len(pool))).indices]
-            self._set_training(True)
+            self._set_training(net, True)
             n_ti = len(ti)
             batch = torch.cat(
                 [data.transform_features[ti], data.positives[pi], data.negatives[hard]]
             ).float()
-            trans_logits, conf_logits = self.net(batch)
+            trans_logits, conf_logits = net(batch)
             labels = data.transform_labels[ti]
             t_loss = F.cross_entropy(
                 trans_logits[:n_ti].reshape(-1, trans_logits.shape[-1]), labels.reshape(-1)
@@ -483,7 +590,7 @@ class TIMRTracker:
             opt.step()
             t_losses.append(float(t_loss.detach()))
             c_losses.append(float(c_loss.detach()))
-        self._set_training(False)
+        self._set_training(net, False)
         return UpdateTrace(
             reason=reason,
             memory=memory,  # type: ignore[arg-type]
@@ -496,9 +603,7 @@ class TIMRTracker:
             seconds=time.perf_counter() - t0,
         )
 
-    def _draw_batch(
-        self, n_t: int, n_pos: int, n_neg: int, transform_batch: int
-    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    def _draw_batch(self, n_t: int, n_pos: int, n_neg: int, transform_batch: int) -> _Draw:
         """Indices of one iteration: transformation samples, positives, negatives' pool."""
         p = self.params
         rng = self._rng

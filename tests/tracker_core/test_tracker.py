@@ -158,12 +158,14 @@ def test_hard_negatives_are_scored_once_per_rescore_period(
     scored: list[int] = []
     score = tracker._score
 
-    def counting(feats):
+    def counting(feats, net=None):
         scored.append(len(feats))
-        return score(feats)
+        return score(feats, net)
 
     monkeypatch.setattr(tracker, "_score", counting)
-    update = tracker._train(data, 10, 81, tracker._update_opt, "periodic", "long", rescore)
+    counts = (len(data.transform_features), len(data.positives), len(data.negatives))
+    draws = tracker._plan(counts, 10, 81)
+    update = tracker._train(data, draws, tracker._update_opt, "periodic", "long", rescore)
     assert len(scored) == expected_scorings
     # each scoring covers the distinct negatives of its iterations' pools, no more
     pool = tracker.params.hard_negative_pool
@@ -203,13 +205,16 @@ def test_proposals_are_scored_and_the_refinement_starts_from_their_best(easy):
     np.testing.assert_array_equal(back.proposals.scores, frames[1].proposals.scores)
 
 
-@pytest.mark.parametrize("backbone", ["vggm", "lite0"])
-def test_same_seed_and_threads_give_identical_boxes(easy, backbone):
-    """Reproducibility as results record it: seed + thread count (+ weights, params)."""
+@pytest.mark.parametrize("backbone, lag", [("vggm", 0), ("lite0", 0), ("lite0", 2)])
+def test_same_seed_and_threads_give_identical_boxes(easy, backbone, lag):
+    """Reproducibility as results record it: seed + thread count (+ weights, params), with
+    updates on the tracking thread or (lag > 0) on their own."""
     import torch
 
     short = make_sequence(dataclasses.replace(EASY, n_frames=6))
-    params = dataclasses.replace(FAST, proposals=8, init_iterations=8)
+    params = dataclasses.replace(
+        FAST, proposals=8, init_iterations=8, update_interval=2, update_lag=lag
+    )
     before = torch.get_num_threads()
     torch.set_num_threads(1)
     try:
@@ -234,3 +239,65 @@ def test_parameter_overrides_are_typed():
         with_overrides(TrackerParams(), ["proposals=lots"])
     with pytest.raises(ValueError, match="proposal_top"):
         with_overrides(TrackerParams(), ["proposals=4", "proposal_top=5"])
+
+
+def _weights(net) -> list[np.ndarray]:
+    return [q.detach().numpy().copy() for q in net.online_parameters()]
+
+
+def test_lagged_update_trains_on_a_thread_and_takes_over_k_frames_later(easy):
+    """update_lag=3, an update every 2 frames: each is applied before the next starts."""
+    params = dataclasses.replace(FAST, update_interval=2, update_lag=3, proposals=8)
+    tracker = create_tracker("mt", None, 0, params).tracker
+    tracker.initialize(easy.frames[0], Box.from_xywh(*easy.groundtruth[0]))
+    assert tracker._trainer is not tracker.net
+    assert tracker._trainer.backbone is tracker.net.backbone  # the trunk is shared
+    first = _weights(tracker.net)
+    np.testing.assert_array_equal(first[0], _weights(tracker._trainer)[0])
+    traces = [tracker.track(easy.frames[i], i) for i in range(1, 6)]
+    by_index = {ft.index: ft for ft in traces}
+    assert [by_index[i].update for i in (1, 2, 3)] == [None] * 3  # 2's runs on its thread
+    # frame 4's update was due while frame 2's ran: frame 2's took over then, one at a time
+    four = by_index[4].update
+    assert four is not None and (four.reason, four.lag_frames) == ("periodic", 2)
+    assert len(four.transform_losses) == params.update_iterations and four.seconds > 0.0
+    assert by_index[5].update is None  # frame 4's is due at frame 7 (or when 6's starts)
+    back = type(by_index[4]).from_json(by_index[4].to_json())
+    assert back.update is not None and back.update.lag_frames == 2
+
+
+def test_lagged_update_weights_change_only_when_due(easy):
+    params = dataclasses.replace(FAST, update_interval=2, update_lag=2, proposals=8)
+    tracker = create_tracker("mt", None, 0, params).tracker
+    tracker.initialize(easy.frames[0], Box.from_xywh(*easy.groundtruth[0]))
+    before = _weights(tracker.net)
+    for i in (1, 2, 3):  # frame 2 starts an update, due at frame 4
+        tracker.track(easy.frames[i], i)
+    for a, b in zip(before, _weights(tracker.net), strict=True):
+        np.testing.assert_array_equal(a, b)
+    ft = tracker.track(easy.frames[4], 4)
+    assert ft.update is not None and ft.update.lag_frames == 2
+    assert any(not np.array_equal(a, b) for a, b in zip(before, _weights(tracker.net), strict=True))
+
+
+def test_lag_keeps_failure_updates_as_algorithm_1(easy):
+    """Failure updates take over on the next frame: the same boxes as without a lag."""
+    noise = np.random.default_rng(0).integers(0, 256, easy.frames[2].shape, dtype=np.uint8)
+    frames = [easy.frames[0], easy.frames[1], noise, noise, easy.frames[2], easy.frames[3]]
+    runs = []
+    for lag in (0, 4):
+        params = dataclasses.replace(FAST, update_interval=1000, update_lag=lag, proposals=8)
+        tracker = create_tracker("mt", None, 0, params).tracker
+        tracker.initialize(frames[0], Box.from_xywh(*easy.groundtruth[0]))
+        runs.append([tracker.track(f, i) for i, f in enumerate(frames[1:], start=1)])
+    sync, lagged = runs
+    np.testing.assert_array_equal([f.box for f in sync], [f.box for f in lagged])
+    assert sync[1].update is not None and sync[1].update.reason == "failure"
+    assert lagged[1].update is None  # started on the failed frame ...
+    assert lagged[2].update is not None and lagged[2].update.lag_frames == 1  # ... shown next
+    assert lagged[2].update.transform_losses == sync[1].update.transform_losses
+
+
+def test_lag_must_not_be_negative():
+    with pytest.raises(ValueError, match="update_lag"):
+        TrackerParams(update_lag=-1)
