@@ -196,7 +196,7 @@ CREATE INDEX IF NOT EXISTS segments_by_video ON annotation_segments (video_id, s
 """
 
 Tracker = Literal["timr-mt", "timr-st", "csrt"]
-MergeRule = Literal["crossfade", "nearest", "confidence", "forward"]
+MergeRule = Literal["crossfade", "switch", "nearest", "confidence", "forward"]
 Direction = Literal["forward", "backward"]
 
 

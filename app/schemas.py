@@ -24,7 +24,7 @@ BoxXYWH = Annotated[
 FrameIndex = Annotated[int, Field(ge=0, le=10_000_000)]
 Seed = Annotated[int, Field(ge=0, le=2**32 - 1)]
 TrackerName = Literal["timr-mt", "timr-st", "csrt"]
-MergeName = Literal["crossfade", "nearest", "confidence", "forward"]
+MergeName = Literal["crossfade", "switch", "nearest", "confidence", "forward"]
 
 
 class _Strict(BaseModel):
@@ -223,7 +223,7 @@ class WorkflowIn(_Strict):
     merge: MergeName | None = Field(
         None,
         description="how a segment's forward and backward passes combine: crossfade "
-        "(default; see app.annotation.merge), nearest, confidence, forward",
+        "(default; see app.annotation.merge), switch, nearest, confidence, forward",
     )
 
 

@@ -446,7 +446,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument(
         "--merge",
         default="crossfade",
-        choices=("crossfade", "nearest", "confidence", "forward"),
+        choices=("crossfade", "switch", "nearest", "confidence", "forward"),
         help="the segment workflows' merge rule (results named WORKFLOW@RULE unless crossfade)",
     )
     args = p.parse_args(argv)

@@ -5,24 +5,38 @@ A segment is the frames strictly between keyframes ``a`` and ``b``. The forward 
 on ``a``'s box, the backward pass on ``b``'s; each drifts the further it gets from its own
 keyframe, and a tracker that lost the target usually stays lost.
 
-**The merge rule**, per frame ``f`` with ``t = (f - a) / (b - a)``:
+**The merge rule** (``crossfade``, the default), per frame ``f`` with ``t = (f - a) / (b -
+a)``:
 
 - only one pass reached ``f``: that pass (``forward`` / ``backward``);
 - the passes agree (IoU >= :data:`AGREE_IOU`): a cross-fade, ``(1 - t) * forward + t *
   backward`` (``merged``): each pass weighs most near its own keyframe, and the track is
   continuous at both keyframes;
-- they disagree: on each maximal stretch of disagreeing frames the track follows the
-  forward pass up to one switch frame and the backward pass after it (never a flip-flop),
-  with the switch placed where the passes' summed scores are highest. A pass's score on a
-  frame is its confidence when both passes have one (TIMR's Confidence-Net), else the
-  distance prior (``1 - t`` forward, ``t`` backward), which puts the switch in the middle
-  of the stretch: the nearer keyframe's pass wins.
+- they disagree: on each maximal stretch of disagreeing frames the track keeps the forward
+  pass until the forward pass reports a failure there (its ``failed`` flag: TIMR's
+  confidence still at or below its threshold after re-detection; CSRT's own), and the
+  backward pass from that frame to the end of the stretch (one switch, never a
+  flip-flop).
+
+Why the forward pass keeps the frames where the passes disagree (the benchmark,
+``bench/annotation_effort.py``, docs/results.md): an annotator who plays the video and
+corrects the first wrong frame ``f`` has just watched the forward pass over ``a .. f-1``
+and found it right; the new segment ``a .. f`` re-runs the same (deterministic) forward
+pass, so any frame the backward pass takes over there is a frame that was right and may
+now be wrong. On Freeman1 and Bolt2 the earlier rule (``switch``: the switch placed where
+the passes' summed confidences are highest) did exactly that: TIMR's confidences sit at
+~1.0 on both passes, so sub-percent differences placed the switch, often at the start of
+the segment, and broke frames the forward pass had right (Freeman1: 14 corrections against
+forward's 6; Bolt2: 38 against 21). A failure the tracker reports is the one signal that
+the forward pass lost the target, and there the backward pass is the better guess.
 
 Other rules, for comparison (``PUT /api/videos/{id}/workflow {"merge": ...}``; the
-benchmark's ``--merge``): ``nearest`` (each frame takes the pass of the nearer keyframe,
-no blending), ``confidence`` (each frame takes the more confident pass; the nearer one
-without confidences) and ``forward`` (the forward pass wherever it exists: what tracking
-only forward from each keyframe would give).
+benchmark's ``--merge``): ``switch`` (the earlier default: one switch per disagreeing
+stretch, where the summed scores are highest, a pass's score its confidence when both
+have one, else the distance prior ``1 - t`` / ``t``), ``nearest`` (each frame takes the
+pass of the nearer keyframe, no blending), ``confidence`` (each frame takes the more
+confident pass; the nearer one without confidences) and ``forward`` (the forward pass
+wherever it exists: what tracking only forward from each keyframe would give).
 
 Interpolation (CVAT's): x, y, w, h linear between the two keyframes; after the last
 keyframe the box stays (there is nothing to interpolate towards); before the first one
@@ -43,8 +57,10 @@ from app.db import MergeRule
 XYWH = tuple[float, float, float, float]
 Source = Literal["user", "forward", "backward", "merged", "interpolated"]
 
-#: Passes whose boxes overlap at least this much are taken to follow the same target.
-AGREE_IOU = 0.5
+#: Passes whose boxes overlap at least this much are taken to follow the same target (and
+#: blended); below it the review list flags a disagreement. Not 0.5: on Freeman1 two passes
+#: at IoU 0.50 (0.60 and 0.42 with the ground truth) blended into a wrong box (0.48).
+AGREE_IOU = 0.7
 
 
 @dataclass(frozen=True, slots=True)
@@ -106,22 +122,17 @@ def merge_passes(
 ) -> dict[int, MergedBox]:
     """The segment's frames strictly between ``a`` and ``b`` (see the module doc). ``a``
     may be -1 (no keyframe before: backward only) and ``b`` the frame count (forward only)."""
-    if rule != "crossfade":
+    if rule not in ("crossfade", "switch"):
         return _pick(a, b, forward, backward, rule)
     out: dict[int, MergedBox] = {}
     stretch: list[int] = []  # consecutive disagreeing frames, pending a switch point
     span = max(1, b - a)
+    place = _until_failure if rule == "crossfade" else _best_sum
 
     def settle() -> None:
         if not stretch:
             return
-        # gain[k]: summed scores if the switch is before stretch[k] (forward on [0, k)).
-        fs = np.array([_score(forward[f], backward[f], 1.0 - (f - a) / span) for f in stretch])
-        bs = np.array([_score(backward[f], forward[f], (f - a) / span) for f in stretch])
-        gain = np.concatenate([[0.0], np.cumsum(fs)]) + np.concatenate(
-            [np.cumsum(bs[::-1])[::-1], [0.0]]
-        )
-        k = len(gain) - 1 - int(np.argmax(gain[::-1]))  # ties keep the forward pass longer
+        k = place(a, span, stretch, forward, backward)
         for i, f in enumerate(stretch):
             out[f] = (
                 MergedBox(forward[f].box, "forward")
@@ -146,6 +157,35 @@ def merge_passes(
             stretch.append(f)
     settle()
     return out
+
+
+def _until_failure(
+    a: int,
+    span: int,
+    stretch: list[int],
+    forward: Mapping[int, PassBox],
+    backward: Mapping[int, PassBox],
+) -> int:
+    """``crossfade``'s switch: at the forward pass's first reported failure in the
+    stretch (the stretch's length when there is none: forward throughout)."""
+    return next((i for i, f in enumerate(stretch) if forward[f].failed), len(stretch))
+
+
+def _best_sum(
+    a: int,
+    span: int,
+    stretch: list[int],
+    forward: Mapping[int, PassBox],
+    backward: Mapping[int, PassBox],
+) -> int:
+    """``switch``'s switch: where the summed scores are highest (forward on ``[0, k)``);
+    ties keep the forward pass longer."""
+    fs = np.array([_score(forward[f], backward[f], 1.0 - (f - a) / span) for f in stretch])
+    bs = np.array([_score(backward[f], forward[f], (f - a) / span) for f in stretch])
+    gain = np.concatenate([[0.0], np.cumsum(fs)]) + np.concatenate(
+        [np.cumsum(bs[::-1])[::-1], [0.0]]
+    )
+    return len(gain) - 1 - int(np.argmax(gain[::-1]))
 
 
 def _pick(

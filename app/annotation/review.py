@@ -24,9 +24,8 @@ import math
 from collections.abc import Mapping
 from dataclasses import dataclass, field
 
-from app.annotation.merge import XYWH, MergedBox, PassBox, iou
+from app.annotation.merge import AGREE_IOU, XYWH, MergedBox, PassBox, iou
 
-DISAGREE_IOU = 0.7
 JUMP_SHIFT = 0.5
 JUMP_AREA = 1.5
 
@@ -92,7 +91,7 @@ def review_list(
         fw, bw = forward.get(f), backward.get(f)
         if fw is not None and bw is not None:
             overlap = iou(fw.box, bw.box)
-            if overlap < DISAGREE_IOU:
+            if overlap < AGREE_IOU:  # the passes do not agree: the merge took one of them
                 flag.add("disagreement", 1.0 - overlap)
         if prev is not None and f - 1 in track and _jumped(prev, entry.box):
             flag.add("jump", 0.6)

@@ -38,36 +38,61 @@ def test_iou():
 
 
 def test_agreeing_passes_cross_fade_by_distance_to_each_keyframe():
-    # a = 0, b = 4: t = 1/4, 2/4, 3/4; forward at x = 100, backward at x = 104 (IoU > 0.5)
+    # a = 0, b = 4: t = 1/4, 2/4, 3/4; forward at x = 100, backward at x = 102 (IoU 0.82)
     fwd = {f: _p(100.0) for f in (1, 2, 3)}
-    bwd = {f: _p(104.0) for f in (1, 2, 3)}
+    bwd = {f: _p(102.0) for f in (1, 2, 3)}
     out = merge_passes(0, 4, fwd, bwd)
-    assert [out[f].box[0] for f in (1, 2, 3)] == [101.0, 102.0, 103.0]
+    assert [out[f].box[0] for f in (1, 2, 3)] == [100.5, 101.0, 101.5]
     assert {e.source for e in out.values()} == {"merged"}
+    # IoU 0.67 (x = 104) is below AGREE_IOU = 0.7: not blended, the forward pass keeps them
+    far = merge_passes(0, 4, fwd, {f: _p(104.0) for f in (1, 2, 3)})
+    assert {e.source for e in far.values()} == {"forward"}
+    assert iou(fwd[1].box, _p(104.0).box) == pytest.approx(2 / 3)
 
 
-def test_disagreement_switches_once_at_the_middle_without_confidence():
+def test_disagreement_keeps_forward_until_it_reports_a_failure():
     # Frames 1..9 between keyframes 0 and 10; the passes never overlap.
+    fwd = {f: _p(0.0, 0.99) for f in range(1, 10)}
+    bwd = {f: _p(100.0, 1.0) for f in range(1, 10)}  # (more confident: does not matter)
+    out = merge_passes(0, 10, fwd, bwd)
+    assert {out[f].source for f in range(1, 10)} == {"forward"}
+    assert out[8].box == fwd[8].box
+    # the forward pass fails on 6 (and recovers on 8): backward from 6 to the stretch's end
+    fwd.update({6: _p(0.0, 0.2, failed=True), 7: _p(0.0, 0.3, failed=True), 8: _p(0.0, 0.9)})
+    out = merge_passes(0, 10, fwd, bwd)
+    assert [out[f].source for f in range(1, 10)] == ["forward"] * 5 + ["backward"] * 4
+    assert out[6].box == bwd[6].box and out[9].box == bwd[9].box
+    # a CSRT pass (no confidence) works the same way: only its failure flag counts
+    csrt_f = {f: _p(0.0, failed=f >= 4) for f in range(1, 10)}
+    csrt_b = {f: _p(100.0) for f in range(1, 10)}
+    out = merge_passes(0, 10, csrt_f, csrt_b)
+    assert [out[f].source for f in range(1, 10)] == ["forward"] * 3 + ["backward"] * 6
+
+
+def test_switch_rule_places_one_switch_by_confidence_or_distance():
+    # "switch" (the earlier default): without confidences, the nearer keyframe's pass
     fwd = {f: _p(0.0) for f in range(1, 10)}
     bwd = {f: _p(100.0) for f in range(1, 10)}
-    out = merge_passes(0, 10, fwd, bwd)
-    sources = [out[f].source for f in range(1, 10)]
-    # the nearer keyframe's pass: forward on 1..5 (t <= 0.5 ties keep forward), backward after
-    assert sources == ["forward"] * 5 + ["backward"] * 4
-    assert out[3].box == fwd[3].box and out[8].box == bwd[8].box
-
-
-def test_disagreement_switch_follows_confidence_when_both_passes_have_one():
-    # Forward is confident up to frame 7, then lost; backward is lost before frame 7.
+    out = merge_passes(0, 10, fwd, bwd, "switch")
+    # forward on 1..5 (t <= 0.5 ties keep forward), backward after
+    assert [out[f].source for f in range(1, 10)] == ["forward"] * 5 + ["backward"] * 4
+    # with confidences: where the summed scores are highest. Forward is confident up to
+    # frame 7, then lost; backward is lost before frame 7.
     fwd = {f: _p(0.0, 0.9 if f <= 7 else 0.1) for f in range(1, 10)}
     bwd = {f: _p(100.0, 0.8 if f > 7 else 0.2) for f in range(1, 10)}
-    out = merge_passes(0, 10, fwd, bwd)
+    out = merge_passes(0, 10, fwd, bwd, "switch")
     assert [out[f].source for f in range(1, 10)] == ["forward"] * 7 + ["backward"] * 2
+    # what broke Freeman1: both at ~1.0, a hair more for backward: all backward
+    fwd = {f: _p(0.0, 0.9990) for f in range(1, 10)}
+    bwd = {f: _p(100.0, 0.9995) for f in range(1, 10)}
+    assert {e.source for e in merge_passes(0, 10, fwd, bwd, "switch").values()} == {"backward"}
+    assert {e.source for e in merge_passes(0, 10, fwd, bwd).values()} == {"forward"}
 
 
 def test_merge_mixes_rules_per_stretch_and_takes_lone_passes():
-    # agree on 1-2, disagree on 3-6, forward only on 7 (backward not there yet)
-    fwd = {1: _p(0.0), 2: _p(0.0), 3: _p(0.0), 4: _p(0.0), 5: _p(0.0), 6: _p(0.0), 7: _p(0.0)}
+    # agree on 1-2, disagree on 3-6 (forward fails on 5), forward only on 7 (backward not
+    # there yet)
+    fwd = {f: _p(0.0, failed=f == 5) for f in range(1, 8)}
     bwd = {1: _p(2.0), 2: _p(2.0), 3: _p(90.0), 4: _p(90.0), 5: _p(90.0), 6: _p(90.0)}
     out = merge_passes(0, 8, fwd, bwd)
     assert out[1].source == out[2].source == "merged"
