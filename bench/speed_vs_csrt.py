@@ -8,10 +8,12 @@
 Every sequence's frames are decoded once, before any timing, then TIMR (online updates on;
 the shipped model and default TrackerParams unless told) and CSRT track exactly those
 frames, one after the other, in every repetition (the order alternates between
-repetitions). fps counts ``track`` calls only (initialisation excluded), timed the same way
-for both (wall clock around the call). The machine may be shared: absolute fps moves with
-the load, so each repetition prints the load average beside its numbers and the summary
-gives the median of the paired ratios.
+repetitions). With ``update_lag > 0`` (the default) TIMR's online updates train on a second
+thread: the stage times are the tracking thread's, and the update thread's training time
+per frame is printed beside them. fps counts ``track`` calls only (initialisation
+excluded), timed the same way for both (wall clock around the call). The machine may be
+shared: absolute fps moves with the load, so each repetition prints the load average
+beside its numbers and the summary gives the median of the paired ratios.
 
 Without ``--root`` on disk (default ``../shared/data/train``, the tuning sequences) it says
 so and measures the synthetic demo alone.
@@ -145,6 +147,12 @@ def main() -> int:
             "ms_per_frame": split,
             "iterations": float(np.mean([f.n_iterations for f in traces])),
             "updates": int(sum(f.update is not None for f in traces)),
+            # training done on the update thread (update_lag > 0), beside the frame times
+            "update_thread_ms": float(
+                sum(f.update.seconds for f in traces if f.update and f.update.lag_frames)
+                / len(traces)
+                * 1000
+            ),
         }
         r["ratio"] = float(r["timr_fps"]) / float(r["csrt_fps"])  # type: ignore[arg-type]
         reps.append(r)
@@ -167,6 +175,11 @@ def main() -> int:
     parts = [f"{s} {ms[s]:.1f} ({100 * ms[s] / total:.0f} %)" for s in STAGES[:-1]]
     print(f"{timr} ms/frame (median over repetitions): " + ", ".join(parts))
     print(f"  other (frame checks, trace) {rest:.1f}; total {total:.1f} ms")
+    if med("update_thread_ms"):
+        print(
+            f"  plus {med('update_thread_ms'):.1f} ms/frame of update training on its own thread"
+            " (update_lag; 'update' above is the tracking thread's wait for it)"
+        )
     if args.json:
         payload = {
             "mode": args.mode,

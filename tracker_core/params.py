@@ -25,6 +25,11 @@ class TrackerParams:
     # --- refinement loop (3.5.1, Algorithm 1 lines 6-10)
     sigma: float = SIGMA  # step: 0.03 of the previous iteration's box
     max_iter: int = 20  # SPEC: default 20
+    # ours: a loop that runs max_iter steps without a stop has wandered (a box shrinking
+    # 3 % a step for 20 steps, then lost for good: data/train person11); True keeps the box
+    # it started from (the proposals' estimate) and its score. False: the thesis, the box
+    # the loop ended on.
+    unconverged_fallback: bool = True
     # --- confidence and re-detection (3.5.5)
     confidence_threshold: float = 0.5  # failure when q <= 0.5
     n_candidates: int = 256  # re-detection candidates
@@ -78,7 +83,9 @@ class TrackerParams:
     # while tracking goes on with the current weights; a periodic update's weights take over
     # this many frames after its memory was collected, a failure update's on the next frame
     # (the weights it would have had in Algorithm 1). 0: each update runs on its frame.
-    update_lag: int = 0
+    # 6: 27 fps instead of 20 on one tracking thread (bench/speed_vs_csrt.py); data/train
+    # tuning set, 3 seeds: AUC 0.560 +- 0.025 vs 0.576 +- 0.038 with 0 (within the spread)
+    update_lag: int = 6
     update_iterations: int = 10  # 10 iterations per update
     transform_batch: int = 81  # balanced 81-sample Transformation-Net batches
     confidence_batch: int = 64  # 64-sample Confidence-Net batches ...

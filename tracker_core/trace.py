@@ -150,6 +150,9 @@ class FrameTrace:
     # candidates scored before refining (TrackerParams.proposals; None when off): the
     # refinement started from candidates[chosen], the mean of the best-scoring ones
     proposals: RedetectionTrace | None = None
+    # the loop ran max_iter steps without a stop and the frame kept the box it started
+    # from (TrackerParams.unconverged_fallback)
+    unconverged: bool = False
 
     @property
     def n_iterations(self) -> int:
@@ -171,6 +174,7 @@ class FrameTrace:
             "update": None if self.update is None else self.update.to_json(),
             "timings": dataclasses.asdict(self.timings),
             "proposals": None if self.proposals is None else self.proposals.to_json(),
+            "unconverged": self.unconverged,
         }
 
     @classmethod
@@ -190,6 +194,7 @@ class FrameTrace:
             proposals=None
             if d.get("proposals") is None
             else RedetectionTrace.from_json(d["proposals"]),
+            unconverged=bool(d.get("unconverged", False)),
         )
 
 

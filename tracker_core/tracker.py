@@ -327,15 +327,16 @@ class TIMRTracker:
         feat_propose = ff.seconds
         # Lines 5-10: iterate refinements.
         t0 = time.perf_counter()
-        iterations, box, conf = self._refine(ff, refine_from)
+        iterations, box, conf, unconverged = self._refine(ff, refine_from)
         t_refine = time.perf_counter() - t0 - (ff.seconds - feat_propose)
         feat_refine = ff.seconds
         # Lines 12-16: accept and remember.
         t0 = time.perf_counter()
         if conf > p.confidence_threshold:
             self._trans = p.candidate_trans
+            path = [] if unconverged else iterations  # a wandering path holds no positives
             visited = np.array(
-                [it.box_in for it in iterations if it.confidence > p.confidence_threshold] + [box]
+                [it.box_in for it in path if it.confidence > p.confidence_threshold] + [box]
             )
             self._memories.push(self._draw_frame_samples(ff, box, visited, index))
         t_mem = time.perf_counter() - t0 - (ff.seconds - feat_refine)
@@ -386,6 +387,7 @@ class TIMRTracker:
             redetection=redetection,
             update=update,
             proposals=proposals,
+            unconverged=unconverged,
             timings=Timings(
                 features=ff.seconds,
                 propose=t_propose,
@@ -406,7 +408,9 @@ class TIMRTracker:
     # ------------------------------------------------------------------ steps
     def _refine(
         self, ff: _FrameFeatures, start: np.ndarray
-    ) -> tuple[list[IterationTrace], np.ndarray, float]:
+    ) -> tuple[list[IterationTrace], np.ndarray, float, bool]:
+        """Lines 5-11 from ``start``: -> (iterations, box, its confidence, whether the loop
+        ran ``max_iter`` steps without a stop and the frame fell back to ``start``)."""
         p = self.params
         w, h = self._frame_size
         box = start
@@ -433,10 +437,12 @@ class TIMRTracker:
                 break
             box = new_box
             visited.append(box)
+        if not stopped and p.unconverged_fallback:
+            return iterations, start, iterations[0].confidence, True
         if not stopped:  # max_iter reached: score the box we ended on (line 11)
             _, q = self._score(self._features(ff, box))
             conf = float(q[0])
-        return iterations, box, conf
+        return iterations, box, conf, False
 
     def _draw_frame_samples(
         self, ff: _FrameFeatures, box: np.ndarray, visited: np.ndarray, index: int

@@ -71,14 +71,17 @@ def test_trace_records_every_iteration_consistently(runs):
             assert it.probabilities.shape == (3, 3)
             np.testing.assert_allclose(it.probabilities.sum(axis=1), 1.0, atol=1e-5)
             assert list(it.actions) == list(it.probabilities.argmax(axis=1))
-        if f.redetection is None:  # accepted: the refined box is the result
+        if f.redetection is None and f.unconverged:  # wandered max_iter steps: kept its start
+            assert f.n_iterations == FAST.max_iter
+            np.testing.assert_array_equal(f.box, f.iterations[0].box_in)
+        elif f.redetection is None:  # accepted: the refined box is the result
             last = f.iterations[-1]
             assert np.array_equal(f.box, last.box_in) or np.array_equal(f.box, last.box_out)
             assert f.confidence > 0.5 and not f.failed
         else:  # re-detection runs exactly when the refined box scored <= 0.5
             assert f.redetection.candidates.shape == (256, 4)
-        if f.update is not None and f.update.reason == "periodic":
-            assert f.index % FAST.update_interval == 0
+        if f.update is not None and f.update.reason == "periodic":  # collected on such a frame
+            assert (f.index - f.update.lag_frames) % FAST.update_interval == 0
         assert f.timings.total >= f.timings.features
 
 
@@ -96,7 +99,7 @@ def test_same_seed_same_run_and_other_seed_differs(easy):
 def test_failure_triggers_redetection_with_256_candidates(easy):
     """A frame of pure noise cannot look like the target: re-detection must run."""
     frames = easy.frames
-    setup = create_tracker("mt", None, 0, FAST)
+    setup = create_tracker("mt", None, 0, dataclasses.replace(FAST, update_lag=0))
     setup.tracker.initialize(frames[0], Box.from_xywh(*easy.groundtruth[0]))
     setup.tracker.track(frames[1])
     noise = np.random.default_rng(0).integers(0, 256, frames[2].shape, dtype=np.uint8)
@@ -296,6 +299,35 @@ def test_lag_keeps_failure_updates_as_algorithm_1(easy):
     assert lagged[1].update is None  # started on the failed frame ...
     assert lagged[2].update is not None and lagged[2].update.lag_frames == 1  # ... shown next
     assert lagged[2].update.transform_losses == sync[1].update.transform_losses
+
+
+def test_unconverged_loop_keeps_its_start_box(easy, monkeypatch):
+    """A loop that never stops (here: always "shrink") ends where it began, not shrunk."""
+    import torch
+
+    for fallback in (True, False):
+        params = dataclasses.replace(FAST, unconverged_fallback=fallback, proposals=8, max_iter=6)
+        tracker = create_tracker("mt", None, 0, params).tracker
+        tracker.initialize(easy.frames[0], Box.from_xywh(*easy.groundtruth[0]))
+        score = tracker._score
+
+        def shrinking(feats, net=None, score=score):
+            probs, conf = score(feats, net)
+            forced = torch.zeros_like(probs)
+            forced[:, 0, 2] = forced[:, 1, 2] = 1.0  # horizontal, vertical: stop ...
+            forced[:, 2, 1] = 1.0  # ... scale: shrink (never all three "stop")
+            return forced, torch.ones_like(conf)  # and every box is the target
+
+        monkeypatch.setattr(tracker, "_score", shrinking)
+        ft = tracker.track(easy.frames[1], 1)
+        start = ft.iterations[0].box_in
+        assert ft.n_iterations == 6 and ft.unconverged == fallback
+        assert ft.redetection is None and not ft.failed
+        if fallback:
+            np.testing.assert_array_equal(ft.box, start)
+        else:
+            assert ft.box[2] < start[2] * 0.9  # the thesis: six 3 % shrinks
+        assert type(ft).from_json(ft.to_json()).unconverged == fallback
 
 
 def test_lag_must_not_be_negative():
