@@ -1,7 +1,8 @@
 """Layer dropping against SGD and freezing at the thesis's schedules, resumable (issue 15).
 
     python bench/layerdrop.py [--out out/layerdrop] [--seeds 0,1,2] [--only vgg11:mnist,...]
-                              [--tiers main,r50,full,timr] [--tables-only] [--max-hours H]
+                              [--tiers main,r50,full,timr] [--runs sgd,drop-positive,...]
+                              [--tables-only] [--max-hours H]
 
 The protocol (thesis 6.4.2, sized down for one CPU core; :data:`PROTOCOL`): every
 configuration is a model, a data set, a width, a training subset, a schedule (epochs /
@@ -31,7 +32,7 @@ import json
 import os
 import statistics
 import time
-from collections.abc import Iterator, Sequence
+from collections.abc import Collection, Iterator, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, cast
@@ -240,16 +241,23 @@ def execute(out: Path, config: Config, split: DataSplit, seed: int, run: str) ->
 
 
 def pending(
-    out: Path, configs: Sequence[Config], seeds: Sequence[int]
+    out: Path,
+    configs: Sequence[Config],
+    seeds: Sequence[int],
+    only_runs: Collection[str] | None = None,
 ) -> Iterator[tuple[Config, int, str]]:
     """The missing runs: first passes seed-major (every configuration's seed 0, then seed 1,
-    ...; one configuration's runs back to back), then the second passes likewise."""
+    ...; one configuration's runs back to back), then the second passes likewise.
+    ``only_runs``: just these runs (e.g. the core ones first on a busy machine); a
+    ``freeze-<rule>`` needs its ``drop-<rule>`` stored or selected too."""
     for first in (True, False):
         for seed in seeds:
             for config in configs:
                 if seed not in config.seeds:
                     continue
                 for run in config.runs if first else config.extra_runs:
+                    if only_runs is not None and run not in only_runs:
+                        continue
                     if stored(out, config, seed, run) is None:
                         yield config, seed, run
 
@@ -259,7 +267,7 @@ def run_protocol(
 ) -> None:
     splits: dict[tuple[str, str, int, int], DataSplit] = {}
     deadline = time.time() + args.max_hours * 3600 if args.max_hours else None
-    todo = list(pending(out, configs, seeds))
+    todo = list(pending(out, configs, seeds, getattr(args, "runs", None)))
     print(f"{len(todo)} runs to go", flush=True)
     for k, (config, seed, run) in enumerate(todo, start=1):
         if deadline is not None and time.time() > deadline:
@@ -611,6 +619,9 @@ def main() -> int:
     p.add_argument("--tiers", default="main,r50,full,timr")
     p.add_argument("--only", default=None, help="model:data,... (default: all)")
     p.add_argument("--rule", default=DEFAULT_RULE, help="the rule of the main table")
+    p.add_argument(
+        "--runs", default=None, help="only these runs, e.g. sgd,drop-positive,freeze-positive"
+    )
     p.add_argument("--data-root", type=Path, default=DEFAULT_DATA_ROOT)
     p.add_argument("--max-hours", type=float, default=None, help="stop starting runs after")
     p.add_argument("--tables-only", action="store_true", help="only tables + plots")
@@ -622,6 +633,10 @@ def main() -> int:
         c for c in PROTOCOL if c.tier in tiers and (only is None or f"{c.model}:{c.data}" in only)
     ]
     seeds = [int(s) for s in args.seeds.split(",")]
+    known = {r for c in PROTOCOL for r in c.all_runs}
+    args.runs = set(args.runs.split(",")) if args.runs else None
+    if args.runs is not None and not args.runs <= known:
+        p.error(f"unknown runs {sorted(args.runs - known)} (known: {sorted(known)})")
     if not args.tables_only:
         print(f"load average {os.getloadavg()}, threads {torch.get_num_threads()}", flush=True)
         run_protocol(args.out, configs, seeds, args)

@@ -199,6 +199,7 @@ def test_bench_reruns_stale_results(tmp_path: Path, monkeypatch: pytest.MonkeyPa
     drop.write_text(json.dumps({**result, "dropped_at": {"conv1": 2}}))
     todo = [run for _, _, run in b.pending(tmp_path, [config], [0])]
     assert todo == ["sgd", b.CORE_RUNS[2]]  # the drop run itself still matches its config
+    assert [run for _, _, run in b.pending(tmp_path, [config], [0], {"sgd"})] == ["sgd"]
     assert set(b.load_runs(tmp_path, config)[0]) == {b.CORE_RUNS[1]}
 
 
