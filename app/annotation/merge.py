@@ -10,33 +10,37 @@ a)``:
 
 - only one pass reached ``f``: that pass (``forward`` / ``backward``);
 - the passes agree (IoU >= :data:`AGREE_IOU`): a cross-fade, ``(1 - t) * forward + t *
-  backward`` (``merged``): each pass weighs most near its own keyframe, and the track is
-  continuous at both keyframes;
-- they disagree: on each maximal stretch of disagreeing frames the track keeps the forward
-  pass until the forward pass reports a failure there (its ``failed`` flag: TIMR's
-  confidence still at or below its threshold after re-detection; CSRT's own), and the
-  backward pass from that frame to the end of the stretch (one switch, never a
-  flip-flop).
+  backward`` (``merged``): each pass weighs most near its own keyframe, and the track
+  arrives continuously at both keyframes;
+- they disagree: the forward pass, except on a frame where it reports a failure (its
+  ``failed`` flag: TIMR's confidence still at or below its threshold after re-detection;
+  CSRT's own) and the backward pass does not: there the backward pass.
 
-Why the forward pass keeps the frames where the passes disagree (the benchmark,
-``bench/annotation_effort.py``, docs/results.md): an annotator who plays the video and
-corrects the first wrong frame ``f`` has just watched the forward pass over ``a .. f-1``
-and found it right; the new segment ``a .. f`` re-runs the same (deterministic) forward
-pass, so any frame the backward pass takes over there is a frame that was right and may
-now be wrong. On Freeman1 and Bolt2 the earlier rule (``switch``: the switch placed where
-the passes' summed confidences are highest) did exactly that: TIMR's confidences sit at
-~1.0 on both passes, so sub-percent differences placed the switch, often at the start of
-the segment, and broke frames the forward pass had right (Freeman1: 14 corrections against
-forward's 6; Bolt2: 38 against 21). A failure the tracker reports is the one signal that
-the forward pass lost the target, and there the backward pass is the better guess.
+Why the forward pass keeps the frames where the passes disagree (measured with
+``bench/annotation_effort.py``, see docs/results.md): an annotator who plays the video and
+corrects the first wrong frame ``f`` has just seen the forward pass over ``a .. f-1`` and
+found it right, and the new segment ``a .. f`` re-runs that same (deterministic) forward
+pass; every frame the backward pass takes over there is a frame that was right and may now
+be wrong. Neither TIMR's confidence nor its failure flag tells which pass is right where
+they disagree: the confidences sit at ~1.0 on both passes (Freeman1, Bolt2), so the earlier
+rule (``switch``, below) placed its switch on sub-percent differences, often at the start
+of the segment (Freeman1: 14 corrections against forward's 6); and a forward pass that
+reports a failure is often still right, and recovers (Bolt2, segment 19-73: confidence
+0.28 on frame 23 with IoU 0.73), so a switch that hands the rest of the stretch to the
+backward pass at the first failure gave frames 23-39 the looser backward boxes (IoU
+0.49-0.73 where forward had 0.52-0.97) and broke frame 25. Per frame, a
+reported failure is the one place where the backward pass is the better guess. Passes that
+agree only loosely are not blended: at IoU 0.50 (Freeman1, frame 100: 0.60 and 0.42 with
+the ground truth) the blend was wrong (0.48).
 
 Other rules, for comparison (``PUT /api/videos/{id}/workflow {"merge": ...}``; the
-benchmark's ``--merge``): ``switch`` (the earlier default: one switch per disagreeing
-stretch, where the summed scores are highest, a pass's score its confidence when both
-have one, else the distance prior ``1 - t`` / ``t``), ``nearest`` (each frame takes the
-pass of the nearer keyframe, no blending), ``confidence`` (each frame takes the more
-confident pass; the nearer one without confidences) and ``forward`` (the forward pass
-wherever it exists: what tracking only forward from each keyframe would give).
+benchmark's ``--merge``): ``switch`` (the earlier default, as it was: passes agree at IoU
+>= 0.5; one switch per disagreeing stretch, where the summed scores are highest, a pass's
+score its confidence when both have one, else the distance prior ``1 - t`` / ``t``),
+``nearest`` (each frame takes the pass of the nearer keyframe, no blending),
+``confidence`` (each frame takes the more confident pass; the nearer one without
+confidences) and ``forward`` (the forward pass wherever it exists: what tracking only
+forward from each keyframe would give).
 
 Interpolation (CVAT's): x, y, w, h linear between the two keyframes; after the last
 keyframe the box stays (there is nothing to interpolate towards); before the first one
@@ -58,9 +62,10 @@ XYWH = tuple[float, float, float, float]
 Source = Literal["user", "forward", "backward", "merged", "interpolated"]
 
 #: Passes whose boxes overlap at least this much are taken to follow the same target (and
-#: blended); below it the review list flags a disagreement. Not 0.5: on Freeman1 two passes
-#: at IoU 0.50 (0.60 and 0.42 with the ground truth) blended into a wrong box (0.48).
+#: blended); below it the review list flags a disagreement.
 AGREE_IOU = 0.7
+#: The same for the ``switch`` rule (the earlier default).
+SWITCH_AGREE_IOU = 0.5
 
 
 @dataclass(frozen=True, slots=True)
@@ -124,15 +129,15 @@ def merge_passes(
     may be -1 (no keyframe before: backward only) and ``b`` the frame count (forward only)."""
     if rule not in ("crossfade", "switch"):
         return _pick(a, b, forward, backward, rule)
+    agree = AGREE_IOU if rule == "crossfade" else SWITCH_AGREE_IOU
     out: dict[int, MergedBox] = {}
-    stretch: list[int] = []  # consecutive disagreeing frames, pending a switch point
+    stretch: list[int] = []  # switch: consecutive disagreeing frames, pending a switch point
     span = max(1, b - a)
-    place = _until_failure if rule == "crossfade" else _best_sum
 
     def settle() -> None:
         if not stretch:
             return
-        k = place(a, span, stretch, forward, backward)
+        k = _best_switch(a, span, stretch, forward, backward)
         for i, f in enumerate(stretch):
             out[f] = (
                 MergedBox(forward[f].box, "forward")
@@ -150,28 +155,20 @@ def merge_passes(
             elif bw is not None:
                 out[f] = MergedBox(bw.box, "backward")
             continue
-        if iou(fw.box, bw.box) >= AGREE_IOU:
+        if iou(fw.box, bw.box) >= agree:
             settle()
             out[f] = MergedBox(_blend(fw.box, bw.box, (f - a) / span), "merged")
-        else:
+        elif rule == "switch":
             stretch.append(f)
+        elif fw.failed and not bw.failed:
+            out[f] = MergedBox(bw.box, "backward")
+        else:
+            out[f] = MergedBox(fw.box, "forward")
     settle()
     return out
 
 
-def _until_failure(
-    a: int,
-    span: int,
-    stretch: list[int],
-    forward: Mapping[int, PassBox],
-    backward: Mapping[int, PassBox],
-) -> int:
-    """``crossfade``'s switch: at the forward pass's first reported failure in the
-    stretch (the stretch's length when there is none: forward throughout)."""
-    return next((i for i, f in enumerate(stretch) if forward[f].failed), len(stretch))
-
-
-def _best_sum(
+def _best_switch(
     a: int,
     span: int,
     stretch: list[int],
