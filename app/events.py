@@ -81,6 +81,7 @@ def frame_events(ft: FrameTrace, run: RunRecord) -> list[tuple[str, dict[str, An
                     if u.confidence_losses
                     else None,
                     "seconds": _num(u.seconds),
+                    "lag_frames": u.lag_frames,  # trained on frame index - lag_frames's memory
                 },
             )
         )

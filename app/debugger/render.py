@@ -150,6 +150,7 @@ def frame_text(s: Session, ft: Any, gt: XYWH | None, cmp_ft: Any, cmp_box: XYWH 
             lines.append(
                 f"update: {u.reason} from {u.memory} memory ({u.memory_frames} frames, "
                 f"{u.positives}+/{u.negatives}-)"
+                + (f", collected on frame {ft.index - u.lag_frames}" if u.lag_frames else "")
             )
         if gt is not None:
             lines.append(f"IoU with ground truth {iou_xywh(box, gt):.2f}")

@@ -383,9 +383,10 @@ class TraceRecorder:
             )
         up = ft.update
         if up is not None:
+            lag = f", collected {up.lag_frames} frames earlier" if up.lag_frames else ""
             self._event(
                 f"frame {f}: model update ({up.reason}, {up.memory} memory of "
-                f"{up.memory_frames} frames, {up.positives} pos / {up.negatives} neg, "
+                f"{up.memory_frames} frames{lag}, {up.positives} pos / {up.negatives} neg, "
                 f"{up.transform_samples} transform samples, {len(up.transform_losses)} iterations, "
                 f"{up.seconds:.2f} s): transform loss {_losses(up.transform_losses)}, "
                 f"confidence loss {_losses(up.confidence_losses)}",

@@ -181,6 +181,7 @@ def fake_run(
                 (0.9, 0.5),
                 (0.7, 0.3),
                 0.1,
+                0 if i == 0 else 2,  # later updates trained beside tracking (update_lag)
             )
         failed = i == redetect[-1] if redetect else False
         frames.append(
@@ -233,6 +234,7 @@ def test_recording_of_a_trace_reads_back_frame_by_frame(tmp_path, mode):
     assert {f for f, lvl, t in events if "re-detection" in t} == {3, 4}
     updates = [(f, t) for f, _, t in events if "model update" in t]
     assert [f for f, _ in updates] == [0, 5] and "0.900 -> 0.500" in updates[0][1]
+    assert "collected 2 frames earlier" in updates[1][1] and "earlier" not in updates[0][1]
     labels = rows(store, "/video/iteration", "Boxes2D:labels")
     first = next(f for f in frames if f.n_iterations)
     assert labels[0]["value"][0] == f"1: {action_label(header, first.iterations[0].actions)}"
