@@ -83,8 +83,9 @@ class TrackerParams:
     # while tracking goes on with the current weights; a periodic update's weights take over
     # this many frames after its memory was collected, a failure update's on the next frame
     # (the weights it would have had in Algorithm 1). 0: each update runs on its frame.
-    # 6: 27 fps instead of 20 on one tracking thread (bench/speed_vs_csrt.py); data/train
-    # tuning set, 3 seeds: AUC 0.560 +- 0.025 vs 0.576 +- 0.038 with 0 (within the spread)
+    # 6: 31.9 fps instead of 25.7 on one torch thread (bench/speed_vs_csrt.py, 3 reps);
+    # data/train tuning set, 3 seeds: AUC 0.560 +- 0.025 vs 0.576 +- 0.038 with 0 (within
+    # the spread; docs/results.md)
     update_lag: int = 6
     update_iterations: int = 10  # 10 iterations per update
     transform_batch: int = 81  # balanced 81-sample Transformation-Net batches
