@@ -141,7 +141,14 @@ def sequence_zip(seq: Sequence) -> bytes:
 class Api:
     def __init__(self, url: str, token: str | None = None) -> None:
         headers = {"Authorization": f"Bearer {token}"} if token else {}
-        self.c = httpx.Client(base_url=url, timeout=600, headers=headers)
+        # No keep-alive: a server paused (SIGSTOP, a busy machine) closes an idle kept-alive
+        # connection when it resumes, racing the next request ("connection reset by peer").
+        self.c = httpx.Client(
+            base_url=url,
+            timeout=600,
+            headers=headers,
+            limits=httpx.Limits(max_keepalive_connections=0),
+        )
 
     def call(self, method: str, path: str, **kw: Any) -> Any:
         r = self.c.request(method, path, **kw)

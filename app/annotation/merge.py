@@ -12,26 +12,26 @@ a)``:
 - the passes agree (IoU >= :data:`AGREE_IOU`): a cross-fade, ``(1 - t) * forward + t *
   backward`` (``merged``): each pass weighs most near its own keyframe, and the track
   arrives continuously at both keyframes;
-- they disagree: the forward pass, except on a frame where it reports a failure (its
-  ``failed`` flag: TIMR's confidence still at or below its threshold after re-detection;
-  CSRT's own) and the backward pass does not: there the backward pass.
+- they disagree: the forward pass (the review list flags the frame: ``disagreement``).
 
-Why the forward pass keeps the frames where the passes disagree (measured with
+Why the forward pass keeps every frame where the passes disagree (measured with
 ``bench/annotation_effort.py``, see docs/results.md): an annotator who plays the video and
 corrects the first wrong frame ``f`` has just seen the forward pass over ``a .. f-1`` and
 found it right, and the new segment ``a .. f`` re-runs that same (deterministic) forward
 pass; every frame the backward pass takes over there is a frame that was right and may now
-be wrong. Neither TIMR's confidence nor its failure flag tells which pass is right where
-they disagree: the confidences sit at ~1.0 on both passes (Freeman1, Bolt2), so the earlier
-rule (``switch``, below) placed its switch on sub-percent differences, often at the start
-of the segment (Freeman1: 14 corrections against forward's 6); and a forward pass that
-reports a failure is often still right, and recovers (Bolt2, segment 19-73: confidence
-0.28 on frame 23 with IoU 0.73), so a switch that hands the rest of the stretch to the
-backward pass at the first failure gave frames 23-39 the looser backward boxes (IoU
-0.49-0.73 where forward had 0.52-0.97) and broke frame 25. Per frame, a
-reported failure is the one place where the backward pass is the better guess. Passes that
-agree only loosely are not blended: at IoU 0.50 (Freeman1, frame 100: 0.60 and 0.42 with
-the ground truth) the blend was wrong (0.48).
+be wrong. Nothing the tracker reports tells which pass is right where they disagree:
+
+- TIMR's confidences sit at ~1.0 on both passes, so the earlier rule (``switch``, below)
+  placed its switch on sub-percent differences, often at the start of the segment
+  (Freeman1: 14 corrections against forward's 6);
+- a failure the forward pass reports is no better: on Bolt2 (segment 23-70) the forward
+  pass failed on frame 26 (confidence 0.03) with its box still right (IoU 0.60), while the
+  backward pass had lost the runner for the whole segment (IoU 0 on every frame) at
+  confidence ~1.0; taking the backward box on the forward pass's failures broke frame 26,
+  then 29, ... (33 corrections by frame 157 against forward's 19 for the whole sequence).
+
+Passes that agree only loosely are not blended: at IoU 0.50 (Freeman1, frame 100: 0.60 and
+0.42 with the ground truth) the blend was wrong (0.48).
 
 Other rules, for comparison (``PUT /api/videos/{id}/workflow {"merge": ...}``; the
 benchmark's ``--merge``): ``switch`` (the earlier default, as it was: passes agree at IoU
@@ -160,8 +160,6 @@ def merge_passes(
             out[f] = MergedBox(_blend(fw.box, bw.box, (f - a) / span), "merged")
         elif rule == "switch":
             stretch.append(f)
-        elif fw.failed and not bw.failed:
-            out[f] = MergedBox(bw.box, "backward")
         else:
             out[f] = MergedBox(fw.box, "forward")
     settle()

@@ -50,28 +50,24 @@ def test_agreeing_passes_cross_fade_by_distance_to_each_keyframe():
     assert iou(fwd[1].box, _p(104.0).box) == pytest.approx(2 / 3)
 
 
-def test_disagreement_keeps_forward_until_it_reports_a_failure():
+def test_disagreement_keeps_the_forward_pass():
     # Frames 1..9 between keyframes 0 and 10; the passes never overlap.
     fwd = {f: _p(0.0, 0.99) for f in range(1, 10)}
     bwd = {f: _p(100.0, 1.0) for f in range(1, 10)}  # (more confident: does not matter)
     out = merge_passes(0, 10, fwd, bwd)
     assert {out[f].source for f in range(1, 10)} == {"forward"}
     assert out[8].box == fwd[8].box
-    # the forward pass fails on 6 and 7 and recovers on 8: backward on 6 and 7 only
-    fwd.update({6: _p(0.0, 0.2, failed=True), 7: _p(0.0, 0.3, failed=True), 8: _p(0.0, 0.9)})
+    # nor does a failure the forward pass reports (Bolt2: a failing TIMR pass is often
+    # still right, and a lost backward one confident)
+    fwd.update({6: _p(0.0, 0.03, failed=True), 7: _p(0.0, 0.3, failed=True)})
     out = merge_passes(0, 10, fwd, bwd)
-    assert [out[f].source for f in range(1, 10)] == ["forward"] * 5 + ["backward"] * 2 + [
-        "forward"
-    ] * 2
-    assert out[6].box == bwd[6].box and out[8].box == fwd[8].box
-    # where both report a failure, the forward pass stays
-    bwd[7] = _p(100.0, 0.1, failed=True)
-    assert merge_passes(0, 10, fwd, bwd)[7].source == "forward"
-    # a CSRT pass (no confidence) works the same way: only its failure flag counts
-    csrt_f = {f: _p(0.0, failed=f >= 4) for f in range(1, 10)}
-    csrt_b = {f: _p(100.0) for f in range(1, 10)}
-    out = merge_passes(0, 10, csrt_f, csrt_b)
-    assert [out[f].source for f in range(1, 10)] == ["forward"] * 3 + ["backward"] * 6
+    assert {out[f].source for f in range(1, 10)} == {"forward"}
+    assert out[6].box == fwd[6].box
+    # the backward pass counts where the forward one is missing or agrees with it
+    del fwd[9]
+    fwd[1] = _p(99.0)
+    out = merge_passes(0, 10, fwd, bwd)
+    assert out[9].source == "backward" and out[1].source == "merged"
 
 
 def test_switch_rule_places_one_switch_by_confidence_or_distance():
@@ -105,7 +101,7 @@ def test_merge_mixes_rules_per_stretch_and_takes_lone_passes():
     bwd = {1: _p(2.0), 2: _p(2.0), 3: _p(90.0), 4: _p(90.0), 5: _p(90.0), 6: _p(90.0)}
     out = merge_passes(0, 8, fwd, bwd)
     assert out[1].source == out[2].source == "merged"
-    assert [out[f].source for f in (3, 4, 5, 6)] == ["forward", "forward", "backward", "forward"]
+    assert [out[f].source for f in (3, 4, 5, 6)] == ["forward"] * 4
     assert out[7].source == "forward"
     # the head (no keyframe before) and tail (none after): one pass each
     assert {e.source for e in merge_passes(-1, 3, {}, {0: _p(1), 1: _p(1), 2: _p(1)}).values()} == {
