@@ -115,7 +115,12 @@ class TrackerParams:
     # 3 seeds: AUC 0.628 +- 0.044 vs 0.623 +- 0.036 with 6, and a ~25 % smaller region pass
     search_margin_cells: int = 3
     max_region_px: int = 427  # cap of a search region side, input pixels
-    region_scale: float = 1.0  # ours: 1 maps the box's crop window onto 107 region pixels
+    # ours: 1 maps the box's crop window onto 107 region pixels. 0.75 (issue 12 round 2):
+    # the shipped models are trained at 0.75 (timr train --region-scale 0.75); on the
+    # held-out data/train tuning set, 3 seeds, the MT model trained and tracked at 0.75
+    # scored 0.671 +- 0.017 against 0.570 +- 0.008 at 1, with a ~0.56x region pass.
+    # A model must track at the scale it was trained at (0.75 on a model trained at 1 lost).
+    region_scale: float = 0.75
 
     def __post_init__(self) -> None:
         if self.mode not in ("mt", "st"):
