@@ -575,9 +575,9 @@ def headline(name: str, summary: Sequence[dict[str, Any]]) -> str:
     parts = []
     for key, text in keys:
         per_config = [
-            statistics.fmean(v[key] for v in s["by_seed"].values())
+            statistics.fmean(v[key] for v in s["by_seed"].values() if key in v)
             for s in summary
-            if all(key in v for v in s["by_seed"].values())
+            if any(key in v for v in s["by_seed"].values())
         ]
         if not per_config:
             continue

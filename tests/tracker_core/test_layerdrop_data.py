@@ -216,9 +216,12 @@ def test_bench_headline_spreads_over_seeds() -> None:
         {"by_seed": {0: seed(50.0, 0.0), 1: seed(60.0, -1.0), 2: seed(70.0, -2.0)}},
         {"by_seed": {0: seed(40.0, 1.0)}},  # one seed: in the mean, not in the spread
     ]
+    del summary[1]["by_seed"][2]["dF"]  # a missing freeze run: the other seeds' mean
     text = b.headline("X", summary)
     # per-config means 70, 60, 40 -> 56.7; per-seed means over configs 0,1: ... only seed 0
     assert "Drop ΔT 56.7 %" in text and "seeds 0 of" in text
+    assert "Drop vs Freeze ΔT 27.5 %" in text  # (35 + 27.5 + 20) / 3
+    summary[1]["by_seed"][2]["dF"] = 35.0
     text = b.headline("X", summary[:2])
     # per-seed means over the two configs: 55, 65, 75 -> std 10
     assert "Drop ΔT 65.0 ± 10.0 %" in text and "ΔA last -1.50 ± 1.00 points" in text
