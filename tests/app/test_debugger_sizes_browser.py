@@ -295,6 +295,9 @@ def test_frame_and_box_where_a_person_sees_them(env, name, viewport):
     # The outline appears on the pixels the mouse went over (changed pixels, before/after).
     after = env.stable_screenshot()
     changed = (np.abs(after.astype(int) - shot.astype(int)) > 40).any(axis=2)
+    # ... and are now light, as the outline is: a frame image re-sent between the two
+    # screenshots changed the (dark) target's pixels too (CI, 1920x1080 in 1280x800)
+    changed &= after.min(axis=2) > 150
     inside = np.zeros_like(changed)
     edge = 4  # the frame's own border may shift by a pixel of anti-aliasing
     inside[int(ry0) + edge : int(ry1) - edge, int(rx0) + edge : int(rx1) - edge] = True
