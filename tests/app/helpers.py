@@ -110,6 +110,20 @@ def wait_for_frames(client: TestClient, run_id: str, n: int, timeout: float = 60
         time.sleep(0.02)
 
 
+def finished_run(http: Any, video: bytes, box: list[float], max_frames: int) -> tuple[str, str]:
+    """Upload ``video`` and track ``box`` for ``max_frames`` over a live server's HTTP client
+    (httpx); -> (video id, run id) once the run has ended."""
+    video_id = http.post("/api/videos?wait=true", files={"file": ("clip.mp4", video)}).json()["id"]
+    run = http.post(
+        "/api/runs", json={"video_id": video_id, "box": box, "max_frames": max_frames}
+    ).json()
+    deadline = time.monotonic() + 120
+    while http.get(f"/api/runs/{run['id']}").json()["status"] in ("queued", "running"):
+        assert time.monotonic() < deadline, "the run did not finish"
+        time.sleep(0.1)
+    return video_id, run["id"]
+
+
 def parse_sse(lines: Iterator[str]) -> list[dict[str, Any]]:
     """SSE lines -> [{"id": int, "event": str, "data": dict}] (comments and retry skipped)."""
     events, current = [], {}

@@ -17,7 +17,7 @@ import httpx
 import pytest
 
 from app.main import create_app
-from tests.app.helpers import app_settings, serve
+from tests.app.helpers import app_settings, finished_run, serve
 from tests.browser import CHROMIUM, FLAGS, MISSING
 
 sync_api = pytest.importorskip("playwright.sync_api", reason="playwright is not installed")
@@ -46,16 +46,8 @@ def server(tmp_path_factory, media) -> Iterator[tuple[str, str, str, object]]:
         serve(settings, app) as base,
         httpx.Client(base_url=base, timeout=120, headers=auth) as http,
     ):
-        video = http.post("/api/videos?wait=true", files={"file": ("clip.mp4", media["v12"])})
-        video = video.json()
-        run = http.post(
-            "/api/runs", json={"video_id": video["id"], "box": media["box12"], "max_frames": 3}
-        ).json()
-        deadline = time.monotonic() + 120
-        while http.get(f"/api/runs/{run['id']}").json()["status"] in ("queued", "running"):
-            assert time.monotonic() < deadline, "the run did not finish"
-            time.sleep(0.1)
-        yield base, video["id"], run["id"], app
+        video_id, run_id = finished_run(http, media["v12"], media["box12"], 3)
+        yield base, video_id, run_id, app
 
 
 def test_login_then_library_debugger_and_viewer(server, tmp_path):

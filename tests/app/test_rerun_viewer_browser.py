@@ -20,7 +20,7 @@ from pathlib import Path
 import httpx
 import pytest
 
-from tests.app.helpers import app_settings, serve
+from tests.app.helpers import app_settings, finished_run, serve
 from tests.browser import CHROMIUM, FLAGS, MISSING
 
 ARTIFACTS = Path(os.environ.get("TIMR_TEST_ARTIFACTS", "out/test-artifacts"))
@@ -31,16 +31,7 @@ def server(tmp_path_factory, media) -> Iterator[tuple[str, str]]:
     """(base URL, id of a finished 4-frame run)."""
     data_dir = tmp_path_factory.mktemp("viewer-data")
     with serve(app_settings(data_dir)) as base, httpx.Client(base_url=base, timeout=120) as http:
-        video = http.post("/api/videos?wait=true", files={"file": ("clip.mp4", media["v12"])})
-        video = video.json()
-        run = http.post(
-            "/api/runs", json={"video_id": video["id"], "box": media["box12"], "max_frames": 4}
-        ).json()
-        deadline = time.monotonic() + 120
-        while http.get(f"/api/runs/{run['id']}").json()["status"] in ("queued", "running"):
-            assert time.monotonic() < deadline, "the run did not finish"
-            time.sleep(0.1)
-        yield base, run["id"]
+        yield base, finished_run(http, media["v12"], media["box12"], 4)[1]
 
 
 def test_viewer_files_are_served_same_origin_with_the_right_types(server):
