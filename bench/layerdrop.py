@@ -333,6 +333,34 @@ def mean_macs(result: dict[str, Any]) -> float:
     return sum(e["forward_macs"] for e in log) / max(len(log), 1) / 1e6
 
 
+def versus_sgd(sgd: dict[str, Any], run: dict[str, Any]) -> dict[str, float]:
+    """A run's CPU time and accuracies, and what it saved / lost against the SGD run."""
+    return {
+        "T": run["cpu_s"],
+        "A": run["accuracy"],
+        "A best": run["best_accuracy"],
+        "dT": delta_t(sgd["cpu_s"], run["cpu_s"]),
+        "dT wall": delta_t(sgd["time_s"], run["time_s"]),
+        "dA": run["accuracy"] - sgd["accuracy"],
+        "dA_best": run["best_accuracy"] - sgd["best_accuracy"],
+    }
+
+
+def add(cells: dict[str, Cell], columns: dict[str, str], values: dict[str, float]) -> None:
+    """Append ``values[key]`` to ``cells[column]`` for each ``column: key``."""
+    for column, key in columns.items():
+        cells[column].values.append(values[key])
+
+
+#: The drop run's columns of the main table and of the ablation table: the key in
+#: :func:`versus_sgd` each shows.
+MAIN_DROP = {"Drop T cpu": "T", "Drop A": "A", "Drop A best": "A best", "Drop ΔT (%)": "dT",
+             "Drop ΔT wall (%)": "dT wall", "Drop ΔA (pts)": "dA",
+             "Drop ΔA best (pts)": "dA_best"}  # fmt: skip
+ABLATION_RUN = {"T cpu (s)": "T", "ΔT (%)": "dT", "A (%)": "A", "A best": "A best",
+                "ΔA (pts)": "dA", "ΔA best (pts)": "dA_best"}  # fmt: skip
+
+
 def load_runs(out: Path, config: Config) -> dict[int, dict[str, dict[str, Any]]]:
     """``{seed: {run: result}}`` for the seeds where the run files exist."""
     found: dict[int, dict[str, dict[str, Any]]] = {}
@@ -374,18 +402,9 @@ def main_table(out: Path, configs: Sequence[Config], rule: str) -> tuple[str, li
             cells["SGD T cpu (s)"].values.append(s["cpu_s"])
             cells["SGD A (%)"].values.append(s["accuracy"])
             cells["SGD A best"].values.append(s["best_accuracy"])
-            cells["Drop T cpu"].values.append(d["cpu_s"])
-            cells["Drop A"].values.append(d["accuracy"])
-            cells["Drop A best"].values.append(d["best_accuracy"])
-            cells["Drop ΔT (%)"].values.append(delta_t(s["cpu_s"], d["cpu_s"]))
-            cells["Drop ΔT wall (%)"].values.append(delta_t(s["time_s"], d["time_s"]))
-            cells["Drop ΔA (pts)"].values.append(d["accuracy"] - s["accuracy"])
-            cells["Drop ΔA best (pts)"].values.append(d["best_accuracy"] - s["best_accuracy"])
-            by_seed[seed] = {
-                "dT": delta_t(s["cpu_s"], d["cpu_s"]),
-                "dA": d["accuracy"] - s["accuracy"],
-                "dA_best": d["best_accuracy"] - s["best_accuracy"],
-            }
+            v = versus_sgd(s, d)
+            add(cells, MAIN_DROP, v)
+            by_seed[seed] = {k: v[k] for k in ("dT", "dA", "dA_best")}
             if f_run in runs:
                 by_seed[seed]["dF"] = delta_t(runs[f_run]["cpu_s"], d["cpu_s"])
             cells["MMAC SGD"].values.append(mean_macs(s))
@@ -437,12 +456,7 @@ def ablation_table(out: Path, configs: Sequence[Config]) -> str:
                     continue
                 seeds.append(seed)
                 s, d = runs["sgd"], runs[run]
-                c["T cpu (s)"].values.append(d["cpu_s"])
-                c["ΔT (%)"].values.append(delta_t(s["cpu_s"], d["cpu_s"]))
-                c["A (%)"].values.append(d["accuracy"])
-                c["A best"].values.append(d["best_accuracy"])
-                c["ΔA (pts)"].values.append(d["accuracy"] - s["accuracy"])
-                c["ΔA best (pts)"].values.append(d["best_accuracy"] - s["best_accuracy"])
+                add(c, ABLATION_RUN, versus_sgd(s, d))
                 c["units dropped"].values.append(len(d["dropped_at"]))
                 if d["dropped_at"]:
                     c["first drop (epoch)"].values.append(min(d["dropped_at"].values()))

@@ -14,7 +14,8 @@ only the last conv unit and the dense units.
 
 from __future__ import annotations
 
-from collections.abc import Iterable, Sequence
+from collections.abc import Iterable, Iterator, Sequence
+from contextlib import contextmanager
 from dataclasses import dataclass
 from typing import Literal, cast
 
@@ -132,6 +133,19 @@ def set_tail_trainable(split: Split) -> None:
         unit.eval()
 
 
+@contextmanager
+def evaluating(model: nn.Module) -> Iterator[None]:
+    """``model`` in eval mode without autograd; every module's own mode restored after."""
+    modes = [(m, m.training) for m in model.modules()]
+    model.eval()
+    try:
+        with torch.no_grad():
+            yield
+    finally:
+        for m, mode in modes:
+            m.training = mode
+
+
 def count_parameters(units: Iterable[nn.Module]) -> int:
     return sum(p.numel() for u in units for p in u.parameters())
 
@@ -159,14 +173,10 @@ def forward_macs(model: BlockModel, carry: Carry, start: int = 0) -> int:
         for m in u.modules()
         if isinstance(m, nn.Conv2d | nn.Linear)
     ]
-    modes = [(m, m.training) for m in model.modules()]
-    model.eval()
     try:
-        with torch.no_grad():
+        with evaluating(model):
             model.run(carry, start)
     finally:
         for h in handles:
             h.remove()
-        for m, mode in modes:
-            m.training = mode
     return total

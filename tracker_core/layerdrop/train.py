@@ -55,6 +55,7 @@ from tracker_core.layerdrop.blocks import (
     BlockModel,
     Split,
     count_parameters,
+    evaluating,
     forward_macs,
     set_tail_trainable,
 )
@@ -147,15 +148,11 @@ class TrainResult:
 
 def evaluate(model: BlockModel, data: ImageData, batch_size: int = 256) -> float:
     """Top-1 accuracy (%) of the full model in eval mode."""
-    modes = [(m, m.training) for m in model.modules()]
-    model.eval()
     correct = 0
-    with torch.no_grad():
+    with evaluating(model):
         for start in range(0, len(data), batch_size):
             idx = torch.arange(start, min(start + batch_size, len(data)))
             correct += int((model(data.batch(idx)).argmax(1) == data.labels[idx]).sum())
-    for m, mode in modes:
-        m.training = mode
     return 100.0 * correct / max(len(data), 1)
 
 
@@ -188,14 +185,19 @@ class _Costs:
 
     def macs(self, start: int) -> int:
         if start not in self._macs:
-            modes = [(m, m.training) for m in self.model.modules()]
-            self.model.eval()
-            with torch.no_grad():
+            with evaluating(self.model):
                 carry = self.model.run((self.sample,), 0, start)
-            for m, mode in modes:
-                m.training = mode
             self._macs[start] = forward_macs(self.model, carry, start)
         return self._macs[start]
+
+
+@dataclass(frozen=True, slots=True)
+class _Timing:
+    """One epoch's wall and CPU seconds (caching included) and its caching seconds."""
+
+    seconds: float
+    cpu_seconds: float
+    cache_seconds: float
 
 
 @dataclass(frozen=True, slots=True)
@@ -252,13 +254,24 @@ class _Run:
 
     def epoch(self, epoch: int) -> None:
         """Train one epoch (caching first if a drop is pending), then decide and log."""
-        config = self.config
         start, cpu_start = time.perf_counter(), time.process_time()
-        lr = config.lr_at(epoch)
-        for group in self.optimiser.param_groups:
-            group["lr"] = lr
+        lr = self._set_lr(epoch)
         cache_s = self._update_cache()
         split = Split(self.model, self.cut)
+        cost, stats = self._train(split, epoch)
+        timing = _Timing(time.perf_counter() - start, time.process_time() - cpu_start, cache_s)
+        decision = self._end_of_epoch(epoch, stats, built_cache=cache_s > 0.0)
+        self.log.append(self._entry(epoch, split, lr, cost, timing, decision))
+
+    def _set_lr(self, epoch: int) -> float:
+        lr = self.config.lr_at(epoch)
+        for group in self.optimiser.param_groups:
+            group["lr"] = lr
+        return lr
+
+    def _train(self, split: Split, epoch: int) -> tuple[_EpochCost, GradientStats | None]:
+        """The epoch's steps on the head; the gradient statistics too after the warm-up."""
+        config = self.config
         self.model.train()
         set_tail_trainable(split)
         deciding = config.strategy != "sgd" and epoch > config.warmup
@@ -274,34 +287,50 @@ class _Run:
             self.shuffle,
             config.batch_size,
         )
-        seconds = time.perf_counter() - start
-        cpu_seconds = time.process_time() - cpu_start
-        decision = None
-        if stats is not None and cache_s == 0.0 and config.schedule is None:
-            decision = self._decide(epoch, stats)
-        if config.schedule is not None:
+        return cost, stats
+
+    def _end_of_epoch(
+        self, epoch: int, stats: GradientStats | None, built_cache: bool
+    ) -> DropDecision | None:
+        """Replay the given schedule, or let the rule decide (not after sgd's, a warm-up
+        epoch or one that built a cache: lines 11-16 do not update the scores)."""
+        if self.config.schedule is not None:
             self._replay(epoch)
+            return None
+        if stats is None or built_cache:
+            return None
+        return self._decide(epoch, stats)
+
+    def _entry(
+        self,
+        epoch: int,
+        split: Split,
+        lr: float,
+        cost: _EpochCost,
+        timing: _Timing,
+        decision: DropDecision | None,
+    ) -> EpochLog:
+        """The epoch's log line (validating first when ``eval_every`` says so, untimed)."""
+        config = self.config
         runs_from = split.cut if config.strategy == "drop" else 0
         acc = None
         if config.eval_every and epoch % config.eval_every == 0:
             acc = evaluate(self.model, self.data.test)
-        self.log.append(
-            EpochLog(
-                epoch=epoch,
-                seconds=seconds,
-                cpu_seconds=cpu_seconds,
-                cache_seconds=cache_s,
-                loss=cost.loss,
-                cut=split.cut,
-                forward_macs=self.costs.macs(runs_from),
-                forward_params=count_parameters(self.model.units[runs_from:]),
-                trainable_params=self.n_all - count_parameters(self.model.units[: split.cut]),
-                accuracy=acc,
-                decision=decision,
-                tail_seconds=cost.tail_seconds,
-                cache_bytes=self.source.nbytes if isinstance(self.source, FeatureCache) else 0,
-                lr=lr,
-            )
+        return EpochLog(
+            epoch=epoch,
+            seconds=timing.seconds,
+            cpu_seconds=timing.cpu_seconds,
+            cache_seconds=timing.cache_seconds,
+            loss=cost.loss,
+            cut=split.cut,
+            forward_macs=self.costs.macs(runs_from),
+            forward_params=count_parameters(self.model.units[runs_from:]),
+            trainable_params=self.n_all - count_parameters(self.model.units[: split.cut]),
+            accuracy=acc,
+            decision=decision,
+            tail_seconds=cost.tail_seconds,
+            cache_bytes=self.source.nbytes if isinstance(self.source, FeatureCache) else 0,
+            lr=lr,
         )
 
     def _update_cache(self) -> float:
