@@ -1,5 +1,6 @@
 """What the benchmarks that drive a real server share: a TIMR Studio server (uvicorn) in a
-subprocess on a free loopback port, and the reduced tracker settings of the tests.
+subprocess on a free loopback port (and ``free_port``, which the tests use too), with the
+reduced tracker settings of the tests (``tests/clips.py`` ``FAST_PARAMS``) when asked.
 
 Not a benchmark itself. The bench scripts put the repository root on ``sys.path`` and
 ``from bench._server import Server`` (``bench/`` is a plain folder, found as a namespace
@@ -21,27 +22,9 @@ from typing import IO, Any
 
 import httpx
 
-ROOT = Path(__file__).resolve().parents[1]
+from tests.clips import FAST_PARAMS  # the tests' fast tracker settings, as JSON-able kwargs
 
-#: The real tracker with far less work per frame: tests/clips.py ``FAST``, as JSON-able
-#: keyword arguments of ``TrackerParams``.
-FAST_PARAMS = {
-    "init_positives": 20,
-    "init_negatives": 50,
-    "init_transform_pool": 81,
-    "init_transform_batch": 81,
-    "init_iterations": 2,
-    "n_candidates": 16,
-    "update_iterations": 1,
-    "max_iter": 3,
-    "hard_negative_pool": 32,
-    "hard_negatives": 8,
-    "init_memory_positives": 20,
-    "init_memory_negatives": 50,
-    "frame_negatives": 5,
-    "confidence_batch": 16,
-    "transform_batch": 27,
-}
+ROOT = Path(__file__).resolve().parents[1]
 
 # Run by ``python -c`` with the settings as JSON in argv[1].
 _SCRIPT = """

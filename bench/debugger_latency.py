@@ -19,7 +19,6 @@ import argparse
 import json
 import os
 import random
-import socket
 import statistics
 import sys
 import tempfile
@@ -34,6 +33,7 @@ from fastapi.testclient import TestClient  # noqa: E402
 
 from app.main import create_app  # noqa: E402
 from app.settings import Settings  # noqa: E402
+from bench._server import free_port  # noqa: E402
 from tests.app.helpers import FAST  # noqa: E402
 from tests.browser import CHROMIUM, FLAGS  # noqa: E402
 
@@ -58,12 +58,6 @@ WATCH = """
   }).observe(document.body, { subtree: true, childList: true, characterData: true });
 }
 """
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
 
 
 def wait(predicate, timeout: float, what: str):

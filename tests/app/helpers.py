@@ -20,6 +20,7 @@ from fastapi.testclient import TestClient
 
 from app.main import create_app
 from app.settings import Settings
+from bench._server import free_port  # noqa: F401  (the app tests import it from here)
 from tests.clips import FAST  # noqa: F401  (the app tests import it from here)
 from tracker_core.synthetic import SyntheticConfig, make_sequence, write_video
 
@@ -153,6 +154,26 @@ def read_events(client: TestClient, run_id: str, **headers: str) -> list[dict[st
 
 def frame_array(n: int) -> np.ndarray:
     return synthetic(n).frames
+
+
+@contextmanager
+def chromium_page(url: str, width: int = 1280, height: int = 800) -> Iterator[Any]:
+    """Debian's headless Chromium (``tests/browser.py``) on ``url`` in a ``width`` x
+    ``height`` viewport: the playwright page, closed with its browser on exit."""
+    from playwright import sync_api
+
+    from tests.browser import CHROMIUM, FLAGS
+
+    with sync_api.sync_playwright() as pw:
+        browser = pw.chromium.launch(executable_path=str(CHROMIUM), args=FLAGS)
+        context = browser.new_context(viewport={"width": width, "height": height})
+        try:
+            page = context.new_page()
+            page.goto(url)
+            yield page
+        finally:
+            context.close()
+            browser.close()
 
 
 @contextmanager

@@ -8,7 +8,6 @@ either is missing). Screenshot: ``$TIMR_TEST_ARTIFACTS/annotation_review.png``."
 from __future__ import annotations
 
 import os
-import socket
 import time
 from collections.abc import Callable, Iterator
 from pathlib import Path
@@ -16,7 +15,7 @@ from pathlib import Path
 import httpx
 import pytest
 
-from tests.app.helpers import app_settings, running_app, serve, upload
+from tests.app.helpers import app_settings, free_port, running_app, serve, upload
 from tests.browser import CHROMIUM, FLAGS, MISSING
 from tracker_core.synthetic import SyntheticConfig, make_sequence, write_video
 
@@ -121,10 +120,7 @@ def test_debugger_review_folder_jumps_and_accepts(tmp_path, browser):
     """The debugger's "Review list" folder: one button per review item; a click jumps the
     tab to that frame, "Accept this frame" stores it as a keyframe."""
     data, gt = _clip(tmp_path, seed=8)
-    with socket.socket() as sock:
-        sock.bind(("127.0.0.1", 0))
-        port = int(sock.getsockname()[1])
-    with running_app(tmp_path / "data", viser_port=port) as client:
+    with running_app(tmp_path / "data", viser_port=free_port()) as client:
         vid = upload(client, data).json()["id"]
         client.put(f"/api/videos/{vid}/workflow", json={"tracker": "csrt"})
         client.post(f"/api/videos/{vid}/keyframes", json={"frame": 0, "box": gt[0]})

@@ -12,7 +12,6 @@ from __future__ import annotations
 import math
 import re
 import shutil
-import socket
 import tempfile
 import time
 from collections.abc import Callable, Iterator
@@ -26,9 +25,9 @@ from app.db import RunRecord
 from app.debugger.geometry import cxcywh_to_xywh
 from app.debugger.model import GROUNDTRUTH_FILE
 from app.storage import new_id
-from tests.app.helpers import running_app, synthetic, upload, video_bytes
+from tests.app.helpers import chromium_page, free_port, running_app, synthetic, upload, video_bytes
 from tests.app.test_debugger_units import HEADER, crafted_frames
-from tests.browser import CHROMIUM, FLAGS, MISSING
+from tests.browser import CHROMIUM, MISSING
 from tracker_core.trace import write_trace
 
 ARTIFACTS = Path(__file__).resolve().parents[2] / "out" / "test-artifacts" / "debugger"
@@ -49,12 +48,6 @@ def wait_until(predicate: Callable[[], Any], timeout: float = 20.0, what: str = 
         if time.monotonic() > deadline:
             raise AssertionError(f"timed out waiting for {what or predicate}")
         time.sleep(0.05)
-
-
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
 
 
 class Env:
@@ -132,26 +125,18 @@ def env() -> Iterator[Env]:
     tmp = Path(tempfile.mkdtemp(prefix="timr-debugger-"))
     try:
         data, _ = video_bytes(tmp, N_FRAMES)
-        with running_app(tmp / "data", viser_port=_free_port()) as client:
+        with running_app(tmp / "data", viser_port=free_port()) as client:
             services = client.app.state.services
             video_id = upload(client, data).json()["id"]
             gt = synthetic(N_FRAMES).groundtruth
             np.savetxt(services.data.video_dir(video_id) / GROUNDTRUTH_FILE, gt, delimiter=",")
             crafted_id = _crafted_run(services, video_id)
-            with sync_api.sync_playwright() as pw:
-                browser = pw.chromium.launch(executable_path=str(CHROMIUM), args=FLAGS)
-                context = browser.new_context(viewport={"width": 1280, "height": 800})
-                page = context.new_page()
-                page.goto(client.app.state.debugger.url)
+            with chromium_page(client.app.state.debugger.url) as page:
                 e = Env(client, page, video_id, crafted_id)
                 e.wait_status(0, timeout=60)
                 wait_until(lambda: e.session.run is not None, what="the newest run selected")
                 wait_until(e.camera_fitted, what="the camera facing the frame")
-                try:
-                    yield e
-                finally:
-                    context.close()
-                    browser.close()
+                yield e
     finally:
         shutil.rmtree(tmp, ignore_errors=True)
 

@@ -22,7 +22,6 @@ from __future__ import annotations
 
 import re
 import shutil
-import socket
 import tempfile
 from collections.abc import Iterator
 from pathlib import Path
@@ -32,8 +31,8 @@ import cv2
 import numpy as np
 import pytest
 
-from tests.app.helpers import running_app, upload
-from tests.browser import CHROMIUM, FLAGS, MISSING
+from tests.app.helpers import chromium_page, free_port, running_app, upload
+from tests.browser import CHROMIUM, MISSING
 from tracker_core.synthetic import SyntheticConfig, make_sequence, write_video
 
 av = pytest.importorskip("av")
@@ -54,12 +53,6 @@ VIDEOS = {
 }
 VIEWPORTS = [(1280, 800), (1400, 900)]
 POS_TOLERANCE_PX = 3.0  # screen pixels: line width, rounding, the frame's soft edge
-
-
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
 
 
 def _encode(path: Path, width: int, height: int, rotation: int) -> None:
@@ -181,7 +174,7 @@ def correlation(shot: np.ndarray, rect: tuple[float, ...], frame: np.ndarray) ->
 def env() -> Iterator[Env]:
     tmp = Path(tempfile.mkdtemp(prefix="timr-debugger-sizes-"))
     try:
-        with running_app(tmp / "data", viser_port=_free_port()) as client:
+        with running_app(tmp / "data", viser_port=free_port()) as client:
             videos: dict[str, dict[str, Any]] = {}
             for name, (width, height, rotation) in VIDEOS.items():
                 path = tmp / f"{name}.mp4"
@@ -191,21 +184,11 @@ def env() -> Iterator[Env]:
                 videos[name] = resp.json()
             portrait = videos["portrait"]
             assert (portrait["width"], portrait["height"]) == (1080, 1920), portrait
-            with sync_api.sync_playwright() as pw:
-                browser = pw.chromium.launch(executable_path=str(CHROMIUM), args=FLAGS)
-                width, height = VIEWPORTS[0]
-                context = browser.new_context(viewport={"width": width, "height": height})
-                page = context.new_page()
-                page.goto(client.app.state.debugger.url)
+            with chromium_page(client.app.state.debugger.url, *VIEWPORTS[0]) as page:
                 page.get_by_text(re.compile(rf"^frame 0 / {N_FRAMES - 1}$")).wait_for(
                     timeout=60_000
                 )
-                e = Env(client, page, videos)
-                try:
-                    yield e
-                finally:
-                    context.close()
-                    browser.close()
+                yield Env(client, page, videos)
     finally:
         shutil.rmtree(tmp, ignore_errors=True)
 

@@ -27,7 +27,7 @@ from app.debugger.model import (
     probability_html,
 )
 from app.settings import Settings, default_viser_port
-from tests.app.helpers import running_app
+from tests.app.helpers import free_port, running_app
 from tracker_core.trace import (
     FrameTrace,
     IterationTrace,
@@ -258,8 +258,8 @@ def test_debugger_off_reports_no_url(tmp_path):
         assert client.app.state.debugger is None
 
 
-def test_debugger_starts_and_stops_with_the_app(tmp_path, free_port):
-    with running_app(tmp_path, viser_port=free_port) as client:
+def test_debugger_starts_and_stops_with_the_app(tmp_path):
+    with running_app(tmp_path, viser_port=free_port()) as client:
         url = client.get("/api/health").json()["viser_url"]
         debugger = client.app.state.debugger
         assert url == "http://testserver/debugger/"  # on the backend's origin, proxied
@@ -273,8 +273,8 @@ def test_debugger_starts_and_stops_with_the_app(tmp_path, free_port):
     assert client.app.state.debugger is None
 
 
-def test_debugger_binds_loopback_when_the_backend_is_public(tmp_path, free_port):
-    settings = dict(host="0.0.0.0", token="a-long-test-token", viser_port=free_port)
+def test_debugger_binds_loopback_when_the_backend_is_public(tmp_path):
+    settings = dict(host="0.0.0.0", token="a-long-test-token", viser_port=free_port())
     with running_app(tmp_path, **settings) as client:
         headers = {"Authorization": "Bearer a-long-test-token"}
         url = client.get("/api/health", headers=headers).json()["viser_url"]
@@ -282,12 +282,3 @@ def test_debugger_binds_loopback_when_the_backend_is_public(tmp_path, free_port)
         assert client.app.state.debugger.host == "127.0.0.1"
         assert client.get("/debugger/").status_code == 401  # behind the same gate
         assert client.get("/debugger/", headers=headers).status_code == 200
-
-
-@pytest.fixture
-def free_port() -> int:
-    import socket
-
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])

@@ -3,14 +3,13 @@ debugger proxied under ``/debugger/`` behind the same gate (HTTP and its WebSock
 
 from __future__ import annotations
 
-import socket
 import time
 
 import pytest
 from starlette.websockets import WebSocketDisconnect
 
 from app.security import COOKIE, SessionSigner, same_origin
-from tests.app.helpers import running_app
+from tests.app.helpers import free_port, running_app
 
 TOKEN = "correct-horse-battery"
 HTML = {"accept": "text/html,application/xhtml+xml"}
@@ -18,16 +17,10 @@ SAME = {"origin": "http://testserver"}
 EVIL = {"origin": "https://evil.example"}
 
 
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
-
-
 @pytest.fixture(scope="module")
 def env(tmp_path_factory, media):
     tmp = tmp_path_factory.mktemp("login")
-    with running_app(tmp, token=TOKEN, viser_port=_free_port()) as client:
+    with running_app(tmp, token=TOKEN, viser_port=free_port()) as client:
         auth = {"Authorization": f"Bearer {TOKEN}"}
         r = client.post(
             "/api/videos?wait=true", files={"file": ("clip.mp4", media["v12"])}, headers=auth

@@ -8,7 +8,6 @@ find every door shut again. Screenshots: ``out/test-artifacts/login/``.
 from __future__ import annotations
 
 import re
-import socket
 import time
 from collections.abc import Iterator
 from pathlib import Path
@@ -17,7 +16,7 @@ import httpx
 import pytest
 
 from app.main import create_app
-from tests.app.helpers import app_settings, finished_run, serve
+from tests.app.helpers import app_settings, finished_run, free_port, serve
 from tests.browser import CHROMIUM, FLAGS, MISSING
 
 sync_api = pytest.importorskip("playwright.sync_api", reason="playwright is not installed")
@@ -28,17 +27,11 @@ ARTIFACTS = Path(__file__).resolve().parents[2] / "out" / "test-artifacts" / "lo
 TOKEN = "browser-test-token-42"
 
 
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
-
-
 @pytest.fixture(scope="module")
 def server(tmp_path_factory, media) -> Iterator[tuple[str, str, str, object]]:
     """(base URL, video id, finished run id, app)."""
     settings = app_settings(
-        tmp_path_factory.mktemp("login-data"), token=TOKEN, viser_port=_free_port()
+        tmp_path_factory.mktemp("login-data"), token=TOKEN, viser_port=free_port()
     )
     app = create_app(settings)
     auth = {"Authorization": f"Bearer {TOKEN}"}

@@ -5,9 +5,11 @@ from __future__ import annotations
 
 import json
 import time
+from dataclasses import replace
 
-from app.db import RunRecord, Store
+from app.db import Store
 from tests.app.helpers import read_events, running_app, upload, wait_for, wait_for_frames
+from tests.app.test_units import RUN
 from tracker_core.trace import FrameTrace
 
 
@@ -74,25 +76,15 @@ def test_queued_run_at_crash_restarts_from_scratch(tmp_path, media):
     with running_app(tmp_path) as client:
         video = upload(client, media["v12"]).json()
     store = Store(tmp_path / "timr.sqlite3")
-    run = RunRecord(
+    run = replace(
+        RUN,
         id="00000000c0ffee00",
         video_id=video["id"],
         status="queued",
         mode="st",
-        seed=0,
-        weights="default",
-        start_frame=2,
         box=tuple(media["box12"]),
         frames_total=3,
-        frames_done=0,
-        last_frame=None,
-        fps=None,
-        error=None,
-        parent_id=None,
-        resumed_at=(),
         created_at=time.time(),
-        started_at=None,
-        finished_at=None,
     )
     store.add_run(run)
     store.close()
