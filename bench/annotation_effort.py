@@ -302,12 +302,22 @@ def annotate(
                 json={"tracker": tracker, "seed": seed, "method": method, "merge": merge},
             )
 
-            def keyframe(f: int, box: list[float], wait: bool = True) -> None:
+            queued: set[str] = set()
+
+            def count(edit: dict[str, Any]) -> None:
+                """Frames the edit's new passes track (a pass a new segment took over from
+                the one it replaced is not tracked again)."""
                 nonlocal tracked
-                edit = api.call(
-                    "POST", f"/api/videos/{vid}/keyframes", json={"frame": f, "box": box}
+                for s in edit["retracked"]:
+                    for run_id in (s["forward_run"], s["backward_run"]):
+                        if run_id is not None and run_id not in queued:
+                            queued.add(run_id)
+                            tracked += s["end_frame"] - s["start_frame"]
+
+            def keyframe(f: int, box: list[float], wait: bool = True) -> None:
+                count(
+                    api.call("POST", f"/api/videos/{vid}/keyframes", json={"frame": f, "box": box})
                 )
-                tracked += sum(s["frames_total"] for s in edit["retracked"])
                 if wait:
                     api.wait_segments(vid)
 
@@ -327,8 +337,7 @@ def annotate(
                         keyframe(f, [float(v) for v in gt[f]])
                         corrections += 1
                     else:
-                        edit = api.call("POST", f"/api/videos/{vid}/review/{f}/accept")
-                        tracked += sum(s["frames_total"] for s in edit["retracked"])
+                        count(api.call("POST", f"/api/videos/{vid}/review/{f}/accept"))
                         api.wait_segments(vid)
             else:
                 while True:

@@ -13,6 +13,15 @@ stopped and deleted. So an edit re-tracks only the segments next to it and no fr
 elsewhere changes. A new segment inherits the method and tracker of the replaced segment
 that covered its middle (a segment set to ``interpolate`` stays interpolated when split).
 
+A pass is not run twice: when a replaced segment's forward pass started on the new
+segment's first keyframe (same frame, same box, same tracker, seed and weights) and has
+already traced every frame the new segment needs, the new segment takes that run over
+instead of queueing another (likewise a backward pass ending on its last keyframe). A
+keyframe that splits a segment so queues one pass per side, not two, and the boxes the
+annotator already saw before the new keyframe come from the same run. A taken-over run
+that is still going past the new keyframe is stopped there (``cancelled``, its frames
+kept); a pass counts as done once it has traced the segment's frames, whatever its status.
+
 Passes are ordinary runs (``app.jobs``: cancellable, resumable, SSE), with a
 :class:`app.db.RunOptions` row naming the tracker and the direction.
 
@@ -24,6 +33,7 @@ when somebody else edited in between, instead of silently overwriting.
 from __future__ import annotations
 
 import time
+from collections.abc import Collection
 from dataclasses import dataclass, replace
 from typing import Literal
 
@@ -131,7 +141,8 @@ def wanted_segments(
 
 def sync(services: Services, video: VideoRecord, wf: WorkflowRecord) -> list[SegmentRecord]:
     """Bring the stored segments in line with the keyframes (see the module doc); returns
-    the new segments (their runs queued). Call on the event loop, inside ``editing``."""
+    the new segments (their runs queued or taken over). Call on the event loop, inside
+    ``editing``."""
     stored = services.store.list_segments(video.id)
     keyframes = services.store.list_annotations(video.id)
     wanted = wanted_segments(keyframes, video.frames)
@@ -139,6 +150,7 @@ def sync(services: Services, video: VideoRecord, wf: WorkflowRecord) -> list[Seg
     keep = {k: index[k] for k in wanted if k in index}
     kept_ids = {s.id for s in keep.values()}
     gone = [s for s in stored if s.id not in kept_ids]
+    taken: set[str] = set()  # runs of replaced segments that new ones take over
     new: list[SegmentRecord] = []
     for a, b, box_a, box_b in wanted:
         if (a, b, box_a, box_b) in keep:
@@ -150,17 +162,67 @@ def sync(services: Services, video: VideoRecord, wf: WorkflowRecord) -> list[Seg
         seg = SegmentRecord(
             new_id(), video.id, a, b, box_a, box_b, method, tracker, None, None, time.time()
         )
-        new.append(_queue_passes(services, video, wf, seg))
+        seg = _queue_passes(services, video, wf, seg, _reusable(services, wf, seg, gone))
+        taken |= {r for r in (seg.forward_run, seg.backward_run) if r is not None}
+        new.append(seg)
     services.store.replace_segments(video.id, [s.id for s in gone], new)
     for s in gone:
-        _drop_runs(services, s)
+        _drop_runs(services, s, keep=taken)
     return new
 
 
+def pass_need(seg: SegmentRecord) -> int:
+    """Frames each pass of ``seg`` traces: forward ``a .. b-1``, backward ``b .. a+1``."""
+    return seg.end_frame - seg.start_frame
+
+
+def _reusable(
+    services: Services, wf: WorkflowRecord, seg: SegmentRecord, gone: list[SegmentRecord]
+) -> tuple[str | None, str | None]:
+    """Runs of the replaced segments ``gone`` that already traced ``seg``'s passes (see the
+    module doc): (forward, backward), None where there is none. A run still going past
+    ``seg`` is asked to stop."""
+    from app.routers.runs import _weights
+
+    if seg.method != "track":
+        return None, None
+    weights = _weights(services, wf.weights)
+
+    def covering(run_id: str | None, direction: str) -> str | None:
+        run = None if run_id is None else services.store.get_run(run_id)
+        if run is None or run.seed != wf.seed or run.weights != weights:
+            return None
+        options = services.store.get_run_options(run.id)
+        if options is None or options.tracker != seg.tracker or options.direction != direction:
+            return None
+        if run.frames_done < pass_need(seg):
+            return None
+        if run.status in ("queued", "running"):
+            services.runs.request_stop(run.id, "cancel")  # its frames past seg are not needed
+        return run.id
+
+    fwd = bwd = None
+    for old in gone:
+        if old.method != "track" or old.tracker != seg.tracker:
+            continue
+        same_start = (old.start_frame, old.start_box) == (seg.start_frame, seg.start_box)
+        if fwd is None and seg.start_box is not None and same_start:
+            fwd = covering(old.forward_run, "forward")
+        same_end = (old.end_frame, old.end_box) == (seg.end_frame, seg.end_box)
+        if bwd is None and seg.end_box is not None and same_end:
+            bwd = covering(old.backward_run, "backward")
+    return fwd, bwd
+
+
 def _queue_passes(
-    services: Services, video: VideoRecord, wf: WorkflowRecord, seg: SegmentRecord
+    services: Services,
+    video: VideoRecord,
+    wf: WorkflowRecord,
+    seg: SegmentRecord,
+    reuse: tuple[str | None, str | None] = (None, None),
 ) -> SegmentRecord:
-    """The segment with its forward and backward runs queued (none when interpolated)."""
+    """The segment with its forward and backward runs queued (none when interpolated);
+    ``reuse``: (forward, backward) runs to take over instead of queueing new ones."""
     from app.routers.runs import _queue_run, _weights
 
     if seg.method != "track":
@@ -168,12 +230,12 @@ def _queue_passes(
     a, b = seg.start_frame, seg.end_frame
     mode: Literal["mt", "st"] = "st" if seg.tracker == "timr-st" else "mt"
     weights = _weights(services, wf.weights)
-    fwd = bwd = None
-    if seg.start_box is not None:  # forward over a .. b-1 (a: the initialisation)
+    fwd, bwd = reuse
+    if seg.start_box is not None and fwd is None:  # forward over a .. b-1 (a: the init)
         fwd = _queue_run(
             services, video, a, seg.start_box, mode, wf.seed, weights, b - a, None, seg.tracker
         ).id
-    if seg.end_box is not None:  # backward over b .. a+1
+    if seg.end_box is not None and bwd is None:  # backward over b .. a+1
         bwd = _queue_run(
             services,
             video,
@@ -190,9 +252,9 @@ def _queue_passes(
     return replace(seg, forward_run=fwd, backward_run=bwd)
 
 
-def _drop_runs(services: Services, seg: SegmentRecord) -> None:
+def _drop_runs(services: Services, seg: SegmentRecord, keep: Collection[str] = ()) -> None:
     for run_id in (seg.forward_run, seg.backward_run):
-        if run_id is None:
+        if run_id is None or run_id in keep:
             continue
         services.runs.request_stop(run_id, "deleted")
         services.hub.retire(run_id)
@@ -239,12 +301,15 @@ def segment_states(services: Services, video: VideoRecord) -> list[SegmentState]
             )
             if r is not None
         )
-        total = sum(r.frames_total for r in runs)
-        done = sum(r.frames_done for r in runs)
+        # A pass needs the segment's frames (a run taken over from a longer segment has
+        # more); one that traced them is done, whatever its status.
+        need = pass_need(seg)
+        total = sum(min(r.frames_total, need) for r in runs)
+        done = sum(min(r.frames_done, need) for r in runs)
         if seg.method == "interpolate":
             state = "interpolated"
         else:
-            statuses = {r.status for r in runs}
+            statuses = {"done" if r.frames_done >= need else r.status for r in runs}
             state = next(
                 (
                     s

@@ -81,16 +81,30 @@ def test_keyframe_edits_retrack_only_their_neighbouring_segments(tmp_path, clip)
         assert {sources[f] for f in range(21, N)} == {"forward"}
         # Add a keyframe at 10: only the segment 0-20 is re-tracked; 20.. is unchanged.
         r = client.post(f"/api/videos/{vid}/keyframes", json={"frame": 10, "box": _gt(gt, 10)})
-        assert [(s["start_frame"], s["end_frame"]) for s in r.json()["retracked"]] == [
-            (0, 10),
-            (10, 20),
-        ]
+        split = r.json()["retracked"]
+        assert [(s["start_frame"], s["end_frame"]) for s in split] == [(0, 10), (10, 20)]
+        # One new pass per side: 0-10 keeps the forward pass from 0 and 10-20 the backward
+        # pass from 20 (they already traced those frames); the other two are new.
+        assert split[0]["forward_run"] == first["forward_run"]
+        assert split[1]["backward_run"] == first["backward_run"]
+        assert split[0]["frames_total"] == split[1]["frames_total"] == 20  # 10 + 10 frames
+        assert split[0]["backward_run"] not in (first["forward_run"], first["backward_run"])
+        assert split[1]["forward_run"] not in (first["forward_run"], first["backward_run"])
         segs2 = wait_idle(client, vid)["segments"]
         assert segs2[-1]["id"] == segs[1]["id"]  # the tail segment is the same one
+        assert [(s["state"], s["frames_done"], s["frames_total"]) for s in segs2[:2]] == [
+            ("done", 20, 20),
+            ("done", 20, 20),
+        ]
         after = _csv_rows(client, vid)
         assert all(after[f] == before[f] for f in range(20, N))  # byte for byte
-        # The runs of the replaced segment are gone.
-        assert client.get(f"/api/runs/{first['forward_run']}").status_code == 404
+        # The forward boxes before frame 10 are the very ones the annotator saw.
+        fwd = client.get(f"/api/runs/{first['forward_run']}/boxes").json()["boxes"]
+        assert len(fwd) == 20  # the whole run is kept, 0-10 reads its first 10 frames
+        # Replaced segments' runs that no new segment took over are gone.
+        old_ids = {s["forward_run"] for s in segs2} | {s["backward_run"] for s in segs2}
+        for run in client.get("/api/runs", params={"video_id": vid}).json():
+            assert run["id"] in old_ids
         # Correct keyframe 20's box (a correction of a keyframe): 10-20 and the tail
         # re-track, 0-10 does not.
         moved_box = [v + 2.0 for v in _gt(gt, 20)]
@@ -253,6 +267,45 @@ def test_restart_in_the_middle_of_a_retrack(tmp_path, clip):
         assert fwd["resumed_at"] and fwd["status"] == "done"
         track = client.get(f"/api/videos/{vid}/track?format=json").json()["track"]
         assert [e["frame"] for e in track] == list(range(N))
+
+
+def test_a_correction_behind_the_running_tail_takes_its_frames_over(tmp_path, clip):
+    """The sequential annotator's case: the tail's forward pass (TIMR) is past frame 12 when
+    frame 10 is corrected. Frames 1-9 keep that run's boxes (the run is stopped, not
+    re-run), only the backward pass from 10 and the new tail are queued, and the stopped
+    run is neither a "cancelled" segment nor resumed by a segment resume."""
+    data, gt = clip
+    with running_app(tmp_path) as client:
+        vid = upload(client, data).json()["id"]
+        r = client.post(f"/api/videos/{vid}/keyframes", json={"frame": 0, "box": _gt(gt, 0)})
+        tail = r.json()["retracked"][0]
+        run_url = f"/api/runs/{tail['forward_run']}"
+        deadline = time.monotonic() + 120
+        while (client.get(run_url).json()["last_frame"] or 0) < 12:
+            assert time.monotonic() < deadline
+            time.sleep(0.02)
+        seen = client.get(f"/api/videos/{vid}/track?format=json").json()["track"][1:10]
+        r = client.post(f"/api/videos/{vid}/keyframes", json={"frame": 10, "box": _gt(gt, 10)})
+        split = r.json()["retracked"]
+        assert [(s["start_frame"], s["end_frame"]) for s in split] == [(0, 10), (10, N)]
+        assert split[0]["forward_run"] == tail["forward_run"]
+        assert split[1]["forward_run"] != tail["forward_run"]
+        done = wait_idle(client, vid, 300)
+        assert [s["state"] for s in done["segments"]] == ["done", "done"], done
+        old = client.get(run_url).json()
+        assert old["status"] in ("cancelled", "done") and old["frames_done"] >= 10
+        if old["status"] == "cancelled":  # stopped past frame 10, not tracked to the end
+            assert old["frames_done"] < N
+        client.post(f"/api/videos/{vid}/segments/resume")
+        assert client.get(run_url).json()["status"] == old["status"]  # not resumed
+        forward = {e["frame"]: e["box"] for e in seen}
+        boxes = client.get(f"{run_url}/boxes").json()["boxes"]
+        assert len(boxes) == old["frames_done"]
+        track = client.get(f"/api/videos/{vid}/track?format=json").json()["track"]
+        assert [e["frame"] for e in track] == list(range(N))
+        for e in track[1:10]:  # the same forward pass (cross-faded where the new backward
+            assert _iou(e["box"], forward[e["frame"]]) > 0.5  # pass agrees with it)
+            assert e["source"] in ("forward", "merged")
 
 
 def test_cancel_and_resume_one_segment(tmp_path, clip):
