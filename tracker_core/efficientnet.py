@@ -128,7 +128,7 @@ class LiteTrunk(nn.Module):
         self.channels = tuple(specs[t].out_channels for t in self.taps)
         self.requires_grad_(False)
 
-    def forward(self, x: torch.Tensor) -> list[torch.Tensor]:
+    def forward(self, x: torch.Tensor) -> tuple[torch.Tensor, ...]:
         """(N, 3, H, W) normalised input -> one map per tap (stride ``self.strides[i]``)."""
         out = []
         h = F.relu6(self.stem(x), inplace=True)  # in place: ~2 ms a frame less
@@ -136,7 +136,7 @@ class LiteTrunk(nn.Module):
             h = block(h)
             if i in self.taps:
                 out.append(h)
-        return out
+        return tuple(out)
 
 
 def _stride_after(specs: tuple[BlockSpec, ...], last: int) -> int:

@@ -2,7 +2,9 @@
 
 from __future__ import annotations
 
+import copy
 import dataclasses
+import pickle
 from pathlib import Path
 
 import numpy as np
@@ -10,7 +12,13 @@ import pytest
 import torch
 import torch.nn.functional as F
 
-from tracker_core.backbones import LITE_GEOMETRY, FeatureMaps, LiteBackbone, sample_cells
+from tracker_core.backbones import (
+    LITE_GEOMETRY,
+    FeatureMaps,
+    LiteBackbone,
+    image_tensor,
+    sample_cells,
+)
 from tracker_core.efficientnet import (
     BN_EPS,
     LiteClassifier,
@@ -82,6 +90,27 @@ def test_trunk_taps_strides_and_channels(lite: LiteBackbone) -> None:
     assert lite.trunk.channels == (40, 112)
     assert lite.channels == 152
     assert not list(lite.parameters())  # frozen: nothing for an optimiser to touch
+
+
+@pytest.mark.parametrize("hw", [(240, 208), (100, 100), (336, 288), (208, 256)])
+def test_frozen_trunk_gives_the_eager_maps_bit_for_bit(hw: tuple[int, int]) -> None:
+    """dense_maps runs the trunk traced once and frozen: every region size, any order."""
+    lite = LiteBackbone((4, 10))
+    lite.dense_maps(np.zeros((240, 208, 3), np.uint8))  # traced on another size
+    image = np.random.default_rng(hw[0]).integers(0, 256, (*hw, 3), dtype=np.uint8)
+    got = lite.dense_maps(image)
+    with torch.no_grad():
+        eager = lite.trunk(normalise(image_tensor(image)))
+    for m, e, s in zip(got.maps, eager, lite.scales, strict=True):
+        assert torch.equal(m, e * s)
+
+
+def test_backbone_copies_and_pickles_after_tracing() -> None:
+    lite = LiteBackbone((4,))
+    image = np.random.default_rng(0).integers(0, 256, (112, 112, 3), dtype=np.uint8)
+    first = lite.dense_maps(image).maps[0]
+    for other in (copy.deepcopy(lite), pickle.loads(pickle.dumps(lite))):
+        assert torch.equal(other.dense_maps(image).maps[0], first)
 
 
 @pytest.mark.parametrize(("shift", "tap"), [(8, 0), (16, 1)])
