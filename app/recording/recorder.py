@@ -34,6 +34,15 @@ tracker's speed) cost ~24 KB a frame.
 Log time and log tick are disabled, so a recording rebuilt from the trace carries the same
 data as the one written live.
 
+Native threads: every ``rr.RecordingStream`` runs two (its batcher and its sender), and
+rerun-sdk 0.41 keeps them after the stream is closed and dropped, until
+``flush_and_cleanup_orphaned_recordings`` runs (``rr.init`` calls it for this reason; a
+server never calls ``rr.init``). ``save(..., default_blueprint=)`` adds a second stream for
+the blueprint that nothing ever closes (the in-memory sink it writes to holds it). A long
+server had 232 threads after 112 runs. So :func:`save_with_blueprint` writes the blueprint
+through a stream it closes at once, and :meth:`TraceRecorder.close` drops its stream and
+runs the clean-up: the thread count stays flat across runs.
+
 Everything here is a pure function of the trace, the frame images and a small
 :class:`RunContext`; nothing reads the database or the web layer.
 """
@@ -50,6 +59,7 @@ from pathlib import Path
 import numpy as np
 import rerun as rr
 import rerun.blueprint as rrb
+from rerun import bindings
 
 from app.media import encode_jpeg
 from tracker_core.datasets import FrameSource, Sequence
@@ -123,6 +133,32 @@ def blueprint(header: TraceHeader) -> rrb.Blueprint:
     )
 
 
+def save_with_blueprint(rec: rr.RecordingStream, path: Path, bp: rrb.Blueprint) -> None:
+    """``rec.save(path, default_blueprint=bp)`` without its two leaked threads (see the
+    module doc): the same steps as rerun-sdk 0.41's ``create_in_memory_blueprint`` and
+    ``save``, keeping the blueprint stream to close it once ``save`` has taken its data."""
+    application_id = rec.get_application_id()
+    assert application_id is not None
+    stream = rr.RecordingStream._from_native(
+        bindings.new_blueprint(
+            application_id=application_id,
+            make_default=False,
+            make_thread_default=False,
+            default_enabled=True,
+        )
+    )
+    stream.set_time("blueprint", sequence=0)
+    bp._log_to_stream(stream)
+    storage = stream.memory_recording()
+    bindings.save(path=str(path), default_blueprint=storage.storage, recording=rec.to_native())
+    stream.disconnect()
+
+
+def release_closed_streams() -> None:
+    """Free the native threads of the recording streams closed and dropped so far."""
+    bindings.flush_and_cleanup_orphaned_recordings()
+
+
 def _xywh(box: np.ndarray) -> np.ndarray:
     """(..., 4) cxcywh -> (..., 4) xywh."""
     b = np.asarray(box, dtype=np.float64)
@@ -192,7 +228,7 @@ class TraceRecorder:
         )
         rec.set_log_time_enabled(False)
         rec.set_log_tick_enabled(False)
-        rec.save(self.path, default_blueprint=blueprint(header))
+        save_with_blueprint(rec, self.path, blueprint(header))
         self._rec = rec
         self._log_static()
         self.flush()
@@ -418,6 +454,8 @@ class TraceRecorder:
         self._send_iterations()
         self._rec.flush()
         self._rec.disconnect()
+        del self._rec  # the last reference: the stream is orphaned, its threads can go
+        release_closed_streams()
 
     def __enter__(self) -> TraceRecorder:
         return self

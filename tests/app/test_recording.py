@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import os
 import subprocess
 import sys
 import warnings
@@ -19,6 +20,7 @@ import pytest
 from rerun.chunk import RrdReader
 
 from app.recording.recorder import (
+    APPLICATION_ID,
     RecordingOptions,
     RunContext,
     TraceRecorder,
@@ -257,6 +259,32 @@ def test_a_flushed_prefix_of_a_live_recording_is_readable(tmp_path):
     check_against_trace(read_store(path), frames[:5], header)
 
 
+def _native_threads() -> int:
+    return len(os.listdir("/proc/self/task"))
+
+
+@pytest.mark.skipif(not Path("/proc/self/task").is_dir(), reason="counts threads in /proc")
+def test_recordings_leave_no_native_threads_behind(tmp_path):
+    """rerun-sdk 0.41 kept 2 native threads per closed stream, and 2 more for the blueprint
+    stream ``save(default_blueprint=)`` makes: a server had 232 threads after 112 runs. Each
+    recording still carries its blueprint."""
+    header, frames = fake_run(n=3)
+
+    def record(i: int) -> Path:
+        path = tmp_path / f"r{i}.rrd"
+        write_recording(path, header, frames, _images(fake_images(3)), RunContext(f"abcdef{i:06d}"))
+        return path
+
+    record(0)  # the first one starts rerun's shared runtime
+    before = _native_threads()
+    paths = [record(i) for i in range(1, 9)]
+    assert _native_threads() <= before  # 8 more recordings, not 16 or 32 more threads
+    for path in paths:
+        (bp,) = RrdReader(str(path)).blueprints()
+        assert (bp.kind, bp.application_id) == ("blueprint", APPLICATION_ID)
+        check_against_trace(read_store(path), frames, header)
+
+
 def test_helpers_pair_images_colour_scores_and_name_actions():
     _, frames = fake_run(n=4)
     stream = iter([(0, np.zeros(1)), (2, np.ones(1)), (3, np.ones(1))])
@@ -365,6 +393,24 @@ def test_run_recording_follows_the_trace_and_goes_with_the_run(tmp_path, media):
         assert not run_dir.exists()
         gone = client.get(f"/api/runs/{first['id']}/recording.rrd")
         assert gone.status_code == 404 and gone.json()["detail"].endswith("not found")
+
+
+@pytest.mark.skipif(not Path("/proc/self/task").is_dir(), reason="counts threads in /proc")
+def test_a_server_keeps_its_thread_count_across_runs(tmp_path, media):
+    with running_app(tmp_path / "data", **_settings_overrides()) as client:
+        video = upload(client, media["v12"]).json()
+        body = {"video_id": video["id"], "box": media["box12"], "max_frames": 2}
+
+        def run() -> None:
+            run_id = client.post("/api/runs", json=body).json()["id"]
+            wait_for(client, run_id, {"done"}, timeout=300)  # the first one imports torch
+            assert _download(client, run_id, tmp_path)[0].status_code == 200
+
+        run()  # the worker, the recorder's runtime
+        before = _native_threads()
+        for _ in range(6):
+            run()
+        assert _native_threads() <= before + 1, (before, _native_threads())
 
 
 def test_resumed_and_crashed_runs_get_a_recording_rebuilt_from_the_trace(tmp_path, media):
