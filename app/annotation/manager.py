@@ -13,14 +13,15 @@ stopped and deleted. So an edit re-tracks only the segments next to it and no fr
 elsewhere changes. A new segment inherits the method and tracker of the replaced segment
 that covered its middle (a segment set to ``interpolate`` stays interpolated when split).
 
-A pass is not run twice: when a replaced segment's forward pass started on the new
-segment's first keyframe (same frame, same box, same tracker, seed and weights) and has
-already traced every frame the new segment needs, the new segment takes that run over
-instead of queueing another (likewise a backward pass ending on its last keyframe). A
-keyframe that splits a segment so queues one pass per side, not two, and the boxes the
-annotator already saw before the new keyframe come from the same run. A taken-over run
-that is still going past the new keyframe is stopped there (``cancelled``, its frames
-kept); a pass counts as done once it has traced the segment's frames, whatever its status.
+A pass is not run twice: when a replaced segment's forward pass went through the new
+segment's first keyframe with exactly its box (it started there, or it tracked that box
+there: the annotator accepted it) with the same tracker, seed and weights, and has already
+traced every frame of the new segment, the new segment takes that run over instead of
+queueing another (likewise a backward pass through its last keyframe). A keyframe that
+splits a segment so queues one pass per side, not two (accepting a pass's own box: one in
+all), and the boxes the annotator already saw come from the same run. A taken-over run
+that is still going past the segment is stopped (``cancelled``, its frames kept); a pass
+counts as done once it has traced the segment's frames, whatever its status.
 
 Passes are ordinary runs (``app.jobs``: cancellable, resumable, SSE), with a
 :class:`app.db.RunOptions` row naming the tracker and the direction.
@@ -162,55 +163,88 @@ def sync(services: Services, video: VideoRecord, wf: WorkflowRecord) -> list[Seg
         seg = SegmentRecord(
             new_id(), video.id, a, b, box_a, box_b, method, tracker, None, None, time.time()
         )
-        seg = _queue_passes(services, video, wf, seg, _reusable(services, wf, seg, gone))
-        taken |= {r for r in (seg.forward_run, seg.backward_run) if r is not None}
-        new.append(seg)
+        reuse = _reusable(services, wf, seg, gone)
+        taken |= {r for r in reuse if r is not None}
+        new.append(_queue_passes(services, video, wf, seg, reuse))
     services.store.replace_segments(video.id, [s.id for s in gone], new)
+    now = new + list(keep.values())
+    in_use = {r for s in now for r in (s.forward_run, s.backward_run) if r is not None}
+    for run_id in taken:  # stop a taken-over run once no segment needs its next frames
+        run = services.store.get_run(run_id)
+        if run is None or not services.runs.active(run_id):
+            continue
+        users = [s for s in now if run_id in (s.forward_run, s.backward_run)]
+        if all(pass_done(s, run) for s in users):
+            services.runs.request_stop(run_id, "cancel")
     for s in gone:
-        _drop_runs(services, s, keep=taken)
+        _drop_runs(services, s, keep=in_use)
     return new
 
 
-def pass_need(seg: SegmentRecord) -> int:
-    """Frames each pass of ``seg`` traces: forward ``a .. b-1``, backward ``b .. a+1``."""
-    return seg.end_frame - seg.start_frame
+def pass_frames(seg: SegmentRecord, run: RunRecord) -> tuple[int, int]:
+    """(done, needed) of one pass of ``seg``: the forward pass traces ``a .. b-1``, the
+    backward one ``b .. a+1`` (``b - a`` frames); a run taken over from a longer segment
+    may have started before them (its earlier frames do not count)."""
+    need = seg.end_frame - seg.start_frame
+    if run.id == seg.forward_run:
+        before = seg.start_frame - run.start_frame
+    else:
+        before = run.start_frame - seg.end_frame
+    return min(need, max(0, run.frames_done - before)), need
+
+
+def pass_done(seg: SegmentRecord, run: RunRecord) -> bool:
+    done, need = pass_frames(seg, run)
+    return done >= need
 
 
 def _reusable(
     services: Services, wf: WorkflowRecord, seg: SegmentRecord, gone: list[SegmentRecord]
 ) -> tuple[str | None, str | None]:
-    """Runs of the replaced segments ``gone`` that already traced ``seg``'s passes (see the
-    module doc): (forward, backward), None where there is none. A run still going past
-    ``seg`` is asked to stop."""
+    """Runs of the replaced segments ``gone`` that can be ``seg``'s passes (see the module
+    doc): (forward, backward), None where there is none."""
     from app.routers.runs import _weights
 
     if seg.method != "track":
         return None, None
     weights = _weights(services, wf.weights)
 
-    def covering(run_id: str | None, direction: str) -> str | None:
+    def covering(run_id: str | None, direction: str, at: int, box: XYWH) -> str | None:
+        """``run_id`` if it went through frame ``at`` with ``box`` and traced seg's frames
+        (or is still going and will)."""
         run = None if run_id is None else services.store.get_run(run_id)
         if run is None or run.seed != wf.seed or run.weights != weights:
             return None
         options = services.store.get_run_options(run.id)
         if options is None or options.tracker != seg.tracker or options.direction != direction:
             return None
-        if run.frames_done < pass_need(seg):
-            return None
-        if run.status in ("queued", "running"):
-            services.runs.request_stop(run.id, "cancel")  # its frames past seg are not needed
-        return run.id
+        if run.start_frame != at or run.box != box:
+            there = services.annotation.passes(services.data, run.id).get(at)
+            if there is None or there.box != box:
+                return None
+        as_pass = replace(
+            seg,
+            forward_run=run.id if direction == "forward" else None,
+            backward_run=run.id if direction == "backward" else None,
+        )
+        if pass_done(as_pass, run):
+            return run.id
+        # still going: only if it ends where seg does (else it would track on past seg)
+        if direction == "forward":
+            ends = run.start_frame + run.frames_total == seg.end_frame
+        else:
+            ends = run.start_frame - run.frames_total == seg.start_frame
+        return run.id if ends and services.runs.active(run.id) else None
 
+    a, b = seg.start_frame, seg.end_frame
     fwd = bwd = None
     for old in gone:
         if old.method != "track" or old.tracker != seg.tracker:
             continue
-        same_start = (old.start_frame, old.start_box) == (seg.start_frame, seg.start_box)
-        if fwd is None and seg.start_box is not None and same_start:
-            fwd = covering(old.forward_run, "forward")
-        same_end = (old.end_frame, old.end_box) == (seg.end_frame, seg.end_box)
-        if bwd is None and seg.end_box is not None and same_end:
-            bwd = covering(old.backward_run, "backward")
+        if fwd is None and seg.start_box is not None and old.start_frame <= a < old.end_frame:
+            fwd = covering(old.forward_run, "forward", a, seg.start_box)
+        if bwd is None and seg.end_box is not None and old.start_frame < b <= old.end_frame:
+            bwd = covering(old.backward_run, "backward", b, seg.end_box)
     return fwd, bwd
 
 
@@ -278,7 +312,8 @@ def set_segment(
         services, video, wf, replace(changed, id=new_id(), created_at=time.time())
     )
     services.store.replace_segments(video.id, [seg.id], [fresh])
-    _drop_runs(services, seg)
+    others = services.store.list_segments(video.id)  # a run may be shared with a neighbour
+    _drop_runs(services, seg, keep={r for s in others for r in (s.forward_run, s.backward_run)})
     return fresh
 
 
@@ -303,13 +338,13 @@ def segment_states(services: Services, video: VideoRecord) -> list[SegmentState]
         )
         # A pass needs the segment's frames (a run taken over from a longer segment has
         # more); one that traced them is done, whatever its status.
-        need = pass_need(seg)
-        total = sum(min(r.frames_total, need) for r in runs)
-        done = sum(min(r.frames_done, need) for r in runs)
+        counts = [pass_frames(seg, r) for r in runs]
+        done = sum(d for d, _ in counts)
+        total = sum(n for _, n in counts)
         if seg.method == "interpolate":
             state = "interpolated"
         else:
-            statuses = {"done" if r.frames_done >= need else r.status for r in runs}
+            statuses = {"done" if pass_done(seg, r) else r.status for r in runs}
             state = next(
                 (
                     s

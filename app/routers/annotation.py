@@ -249,7 +249,7 @@ async def segment_action(
 async def _resume(services: Services, states: list[m.SegmentState]) -> None:
     for st in states:
         for run in st.runs:
-            if run.frames_done >= m.pass_need(st.segment):
+            if m.pass_done(st.segment, run):
                 continue  # it traced the segment's frames (a run taken over from a longer one)
             if run.status in RESUMABLE and not services.runs.active(run.id):
                 await resume_run(run.id, services)

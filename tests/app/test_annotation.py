@@ -308,6 +308,45 @@ def test_a_correction_behind_the_running_tail_takes_its_frames_over(tmp_path, cl
             assert e["source"] in ("forward", "merged")
 
 
+def test_accepting_a_forward_box_queues_only_the_backward_pass_to_it(tmp_path, clip):
+    """Accepting a frame whose box is the forward pass's own: the segments on both sides
+    take that run over (it went through the frame with that box), only the backward pass
+    to the accepted frame is new, and every frame after it stays byte for byte. Making one
+    of the two segments interpolated keeps the run its neighbour still uses."""
+    data, gt = clip
+    with running_app(tmp_path) as client:
+        vid = upload(client, data).json()["id"]
+        client.put(f"/api/videos/{vid}/workflow", json={"tracker": "csrt"})
+        r = client.post(f"/api/videos/{vid}/keyframes", json={"frame": 0, "box": _gt(gt, 0)})
+        tail = r.json()["retracked"][0]
+        wait_idle(client, vid)
+        before = _csv_rows(client, vid)
+        assert before[15].split(",")[5] == "forward"
+        r = client.post(f"/api/videos/{vid}/review/15/accept")
+        assert r.status_code == 201, r.text
+        split = r.json()["retracked"]
+        assert [(s["start_frame"], s["end_frame"]) for s in split] == [(0, 15), (15, N)]
+        assert split[0]["forward_run"] == split[1]["forward_run"] == tail["forward_run"]
+        assert split[0]["backward_run"] not in (None, tail["forward_run"])
+        assert split[1]["backward_run"] is None
+        done = wait_idle(client, vid)["segments"]
+        assert [(s["state"], s["frames_done"], s["frames_total"]) for s in done] == [
+            ("done", 30, 30),  # 15 forward + 15 backward
+            ("done", N - 15, N - 15),
+        ]
+        after = _csv_rows(client, vid)
+        assert after[15].split(",")[1:5] == before[15].split(",")[1:5]  # now "user"
+        assert all(after[f] == before[f] for f in range(16, N))  # byte for byte
+        r = client.patch(
+            f"/api/videos/{vid}/segments/{done[1]['id']}", json={"method": "interpolate"}
+        )
+        assert r.status_code == 200, r.text
+        assert client.get(f"/api/runs/{tail['forward_run']}").status_code == 200
+        track = client.get(f"/api/videos/{vid}/track?format=json").json()["track"]
+        assert [e["frame"] for e in track] == list(range(N))
+        assert {e["source"] for e in track[16:]} == {"interpolated"}
+
+
 def test_cancel_and_resume_one_segment(tmp_path, clip):
     data, gt = clip
     with running_app(tmp_path) as client:
