@@ -443,7 +443,7 @@ def ablation_table(out: Path, configs: Sequence[Config]) -> str:
     cols = ["network", "data", "rule", "seeds", "T cpu (s)", "ΔT (%)", "A (%)", "A best",
             "ΔA (pts)", "ΔA best (pts)", "units dropped", "first drop (epoch)"]  # fmt: skip
     lines = ["| " + " | ".join(cols) + " |", "|" + "---|" * len(cols)]
-    means: dict[str, list[tuple[float, float, float]]] = {r: [] for r in rules}
+    summaries: dict[str, list[dict[str, Any]]] = {r: [] for r in rules}
     for config in configs:
         if not set(rules) & set(config.extra_runs):
             continue
@@ -451,28 +451,27 @@ def ablation_table(out: Path, configs: Sequence[Config]) -> str:
         for run in rules:
             c = {k: Cell() for k in cols[4:]}
             seeds = []
+            by_seed: dict[int, dict[str, float]] = {}
             for seed, runs in sorted(found.items()):
                 if not {"sgd", run} <= runs.keys():
                     continue
                 seeds.append(seed)
                 s, d = runs["sgd"], runs[run]
-                add(c, ABLATION_RUN, versus_sgd(s, d))
+                v = versus_sgd(s, d)
+                add(c, ABLATION_RUN, v)
+                by_seed[seed] = {k: v[k] for k in ("dT", "dA", "dA_best")}
                 c["units dropped"].values.append(len(d["dropped_at"]))
                 if d["dropped_at"]:
                     c["first drop (epoch)"].values.append(min(d["dropped_at"].values()))
             if seeds:
-                means[run].append((c["ΔT (%)"].mean, c["ΔA (pts)"].mean, c["ΔA best (pts)"].mean))
+                summaries[run].append({"by_seed": by_seed})
                 seed_list = ",".join(map(str, seeds))
                 lines.append(row([label(config), config.data, run[5:], seed_list, *c.values()]))
     lines.append("")
     lines.append("Mean over the configurations above (of each one's seed mean):")
-    for run, vals in means.items():
-        if vals:
-            t, a, ab = (statistics.fmean(v[k] for v in vals) for k in range(3))
-            lines.append(
-                f"- {run[5:]}: ΔT {t:.1f} %, ΔA last {a:+.2f}, best {ab:+.2f} points "
-                f"({len(vals)} configurations)"
-            )
+    for run, summary in summaries.items():
+        if summary:
+            lines.append("- " + headline(f"`{run[5:]}`", summary))
     return "\n".join(lines)
 
 

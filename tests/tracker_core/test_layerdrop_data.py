@@ -172,6 +172,8 @@ def test_bench_resumes_where_it_stopped(tmp_path: Path, monkeypatch: pytest.Monk
     assert saved["cpu_s"] > 0 and saved["total_wall_s"] >= saved["time_s"] > 0
     text = b.report(tmp_path, [config], b.DEFAULT_RULE)
     assert "| VGG-11 | mnist | 64 | 0,1 |" in text and "± " in text
+    (ablation_mean,) = [line for line in text.splitlines() if line.startswith("- `none`")]
+    assert "Drop ΔT " in ablation_mean and " ± " in ablation_mean  # spread over seeds 0,1
     assert b.plot(tmp_path, [config][0], b.DEFAULT_RULE).exists()
 
 
