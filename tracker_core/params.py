@@ -85,8 +85,11 @@ class TrackerParams:
     # (the weights it would have had in Algorithm 1). 0: each update runs on its frame.
     # 6: 31.9 fps instead of 25.7 on one torch thread (bench/speed_vs_csrt.py, 3 reps);
     # data/train tuning set, 3 seeds: AUC 0.560 +- 0.025 vs 0.576 +- 0.038 with 0 (within
-    # the spread; docs/results.md)
-    update_lag: int = 6
+    # the spread; docs/results.md). 8 (issue 12 round 3): once the trunk got faster, an
+    # update (~160 ms) no longer fit in 6 frames and tracking waited for it: ratio to CSRT
+    # 0.744 against 0.674 / 0.685 with 6 (same quiet session); tuning set 0.659 +- 0.014
+    # against 0.671 +- 0.017 (within the spread).
+    update_lag: int = 8
     update_iterations: int = 10  # 10 iterations per update
     transform_batch: int = 81  # balanced 81-sample Transformation-Net batches
     confidence_batch: int = 64  # 64-sample Confidence-Net batches ...
