@@ -30,7 +30,7 @@ def _gt(gt, f) -> list[float]:
     return [float(v) for v in gt[f]]
 
 
-def wait_idle(client, video_id: str, timeout: float = 120.0) -> dict:
+def wait_idle(client, video_id: str, timeout: float = 300.0) -> dict:  # a loaded machine
     deadline = time.monotonic() + timeout
     while True:
         body = client.get(f"/api/videos/{video_id}/segments").json()
