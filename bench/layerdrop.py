@@ -21,8 +21,8 @@ file whose recorded lr, lr steps, batch, epochs or seed differ from its configur
 or a freeze run whose drop run has another schedule, is rerun, not resumed), and
 ``--tables-only`` re-prints the tables and plots from whatever runs exist. The tables
 (mean +- std over the seeds present) go to stdout and ``OUT/tables.md``; the per-epoch plots
-(forward MACs, parameters in the forward pass, seconds per epoch with the caching time
-starred, test accuracy) to ``OUT/<config>.png``.
+(forward MACs, parameters in the forward pass, CPU seconds per epoch, starred where
+the epoch built a cache, test accuracy) to ``OUT/<config>.png``.
 """
 
 from __future__ import annotations
@@ -557,14 +557,14 @@ def plot(out: Path, config: Config, rule: str) -> Path | None:
         axes[1].plot(ep, [e["forward_params"] / 1e3 for e in log], "-", color=colour, label=run)
         axes[2].plot(ep, [e["cpu_seconds"] for e in log], "-", color=colour, label=run)
         if run.startswith("drop"):
-            built = [(e["epoch"], e["cache_seconds"]) for e in log if e["cache_seconds"] > 0]
+            built = [(e["epoch"], e["cpu_seconds"]) for e in log if e["cache_seconds"] > 0]
             if built:
                 axes[2].plot(*zip(*built, strict=True), "*", color=colour, ms=10)
         acc = [(e["epoch"], e["accuracy"]) for e in log if e["accuracy"] is not None]
         if acc:
             axes[3].plot(*zip(*acc, strict=True), "o-", color=colour, ms=3, label=run)
     titles = ("forward MMAC / sample", "parameters in the forward pass (k)",
-              "CPU s / epoch (★ caching, wall)", "test accuracy (%)")  # fmt: skip
+              "CPU s / epoch (★ built a cache)", "test accuracy (%)")  # fmt: skip
     for ax, title in zip(axes, titles, strict=True):
         ax.set_title(title, fontsize=10)
         ax.set_xlabel("epoch")
