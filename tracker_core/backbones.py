@@ -30,6 +30,7 @@ Backbones (``BACKBONES``):
 
 from __future__ import annotations
 
+import threading
 import warnings
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -124,6 +125,35 @@ def image_tensor(image: np.ndarray) -> torch.Tensor:
     return torch.from_numpy(np.ascontiguousarray(arr)).permute(0, 3, 1, 2).float()
 
 
+TrunkRun = Callable[[torch.Tensor], tuple[torch.Tensor, ...]]
+_FROZEN: dict[tuple[int, ...], TrunkRun] = {}
+_FROZEN_LOCK = threading.Lock()
+
+
+def _frozen_trunk(trunk: LiteTrunk, x: torch.Tensor) -> TrunkRun:
+    """The ImageNet trunk with ``trunk``'s taps, traced and frozen by TorchScript once per
+    process (every LiteBackbone loads the same package weights) and shared by all trackers.
+
+    Bit-identical maps for every input size (tests) in ~20 % less time than the eager
+    modules on one thread (best of 25: 12.1 against 14.8 ms on a 240x208 region, a typical
+    search region): the weights become constants and the per-module Python calls go.
+    Tracing costs ~0.6 s. ``torch.jit`` is deprecated in favour of ``torch.compile``, which
+    would compile once per region shape at run time; torch is pinned, and a failed trace
+    falls back to the eager trunk.
+    """
+    with _FROZEN_LOCK:
+        run = _FROZEN.get(trunk.taps)
+        if run is None:
+            try:
+                with warnings.catch_warnings():
+                    warnings.simplefilter("ignore")
+                    traced = torch.jit.trace(trunk, x, check_trace=False)
+                    run = _FROZEN[trunk.taps] = torch.jit.freeze(traced.eval())
+            except (RuntimeError, torch.jit.Error):  # pragma: no cover - torch-version guard
+                run = trunk
+    return run
+
+
 class LiteBackbone(nn.Module):
     """Frozen ImageNet EfficientNet-Lite0 taps as a dense backbone (no trainable parameters).
 
@@ -143,39 +173,11 @@ class LiteBackbone(nn.Module):
         self.channels = sum(self.trunk.channels)
         self.scales = tuple(LITE_TAP_SCALE[t] for t in self.trunk.taps)
         self.offsets = tuple(0.0 for _ in self.trunk.taps)
-        # not a submodule: kept out of state dicts, copies and ``train()``
-        self._run: list[Callable[[torch.Tensor], tuple[torch.Tensor, ...]]] = []
-
-    def _frozen_trunk(self, x: torch.Tensor) -> Callable[[torch.Tensor], tuple[torch.Tensor, ...]]:
-        """The trunk traced and frozen by TorchScript, built on the first call.
-
-        Bit-identical maps for every input size (tests) in ~20 % less time than the eager
-        modules on one thread (best of 25: 12.1 against 14.8 ms on a 240x208 region, a
-        typical search region): the weights become constants and the per-module Python
-        calls go. ``torch.jit`` is deprecated in favour of ``torch.compile``, which would
-        compile per region shape at run time; torch is pinned, and a failed trace falls
-        back to the eager trunk.
-        """
-        if not self._run:
-            try:
-                with warnings.catch_warnings():
-                    warnings.simplefilter("ignore")
-                    traced = torch.jit.trace(self.trunk, x, check_trace=False)
-                    self._run.append(torch.jit.freeze(traced.eval()))
-            except (RuntimeError, torch.jit.Error):  # pragma: no cover - torch-version guard
-                self._run.append(self.trunk)
-        return self._run[0]
-
-    def __getstate__(self) -> dict[str, object]:
-        """Copies and pickles leave the traced trunk behind (ScriptModules do not pickle)."""
-        state = self.__dict__.copy()
-        state["_run"] = []
-        return state
 
     @torch.no_grad()
     def dense_maps(self, image: np.ndarray) -> FeatureMaps:
         x = normalise(image_tensor(image))
-        maps = self._frozen_trunk(x)(x)
+        maps = _frozen_trunk(self.trunk, x)(x)
         return FeatureMaps(
             tuple(m.mul_(s) for m, s in zip(maps, self.scales, strict=True)),
             self.trunk.strides,
