@@ -138,6 +138,12 @@ def sequence_zip(seq: Sequence) -> bytes:
     return buf.getvalue()
 
 
+class ApiError(RuntimeError):
+    def __init__(self, status: int, message: str) -> None:
+        super().__init__(message)
+        self.status = status
+
+
 class Api:
     def __init__(self, url: str, token: str | None = None) -> None:
         headers = {"Authorization": f"Bearer {token}"} if token else {}
@@ -153,7 +159,7 @@ class Api:
     def call(self, method: str, path: str, **kw: Any) -> Any:
         r = self.c.request(method, path, **kw)
         if r.status_code >= 400:
-            raise RuntimeError(f"{method} {path}: {r.status_code} {r.text[:300]}")
+            raise ApiError(r.status_code, f"{method} {path}: {r.status_code} {r.text[:300]}")
         return r.json() if r.content and "json" in r.headers.get("content-type", "") else None
 
     def track(self, video_id: str) -> dict[int, list[float]]:
@@ -285,7 +291,11 @@ def annotate(
                 if f is None:
                     break
                 if run_now["status"] in ("queued", "running"):
-                    api.call("POST", f"/api/runs/{run['id']}/cancel")
+                    try:
+                        api.call("POST", f"/api/runs/{run['id']}/cancel")
+                    except ApiError as e:
+                        if e.status != 409:  # 409: it finished in between
+                            raise
                     tracked += api.wait_stopped(run["id"]) - run_now["frames_done"]
                 run = api.call(
                     "POST",
