@@ -147,10 +147,10 @@ def _frozen_trunk(trunk: LiteTrunk, x: torch.Tensor) -> TrunkRun:
             try:
                 with warnings.catch_warnings():
                     warnings.simplefilter("ignore")
-                    traced = torch.jit.trace(trunk, x, check_trace=False)
-                    run = _FROZEN[trunk.taps] = torch.jit.freeze(traced.eval())
+                    run = torch.jit.freeze(torch.jit.trace(trunk, x, check_trace=False).eval())
             except (RuntimeError, torch.jit.Error):  # pragma: no cover - torch-version guard
-                run = trunk
+                run = trunk  # kept too: a failed trace is not retried on every frame
+            _FROZEN[trunk.taps] = run
     return run
 
 

@@ -168,7 +168,7 @@ def sync(services: Services, video: VideoRecord, wf: WorkflowRecord) -> list[Seg
         new.append(_queue_passes(services, video, wf, seg, reuse))
     services.store.replace_segments(video.id, [s.id for s in gone], new)
     now = new + list(keep.values())
-    in_use = {r for s in now for r in (s.forward_run, s.backward_run) if r is not None}
+    in_use = _runs_of(now)
     for run_id in taken:  # stop a taken-over run once no segment needs its next frames
         run = services.store.get_run(run_id)
         if run is None or not services.runs.active(run_id):
@@ -286,6 +286,11 @@ def _queue_passes(
     return replace(seg, forward_run=fwd, backward_run=bwd)
 
 
+def _runs_of(segments: list[SegmentRecord]) -> set[str]:
+    """The ids of the segments' passes."""
+    return {r for s in segments for r in (s.forward_run, s.backward_run) if r is not None}
+
+
 def _drop_runs(services: Services, seg: SegmentRecord, keep: Collection[str] = ()) -> None:
     for run_id in (seg.forward_run, seg.backward_run):
         if run_id is None or run_id in keep:
@@ -313,7 +318,7 @@ def set_segment(
     )
     services.store.replace_segments(video.id, [seg.id], [fresh])
     others = services.store.list_segments(video.id)  # a run may be shared with a neighbour
-    _drop_runs(services, seg, keep={r for s in others for r in (s.forward_run, s.backward_run)})
+    _drop_runs(services, seg, keep=_runs_of(others))
     return fresh
 
 
