@@ -1,6 +1,10 @@
 """What the benchmarks that drive a real server share: a TIMR Studio server (uvicorn) in a
-subprocess on a free loopback port (and ``free_port``, which the tests use too), with the
-reduced tracker settings of the tests (``tests/clips.py`` ``FAST_PARAMS``) when asked.
+subprocess on a free loopback port, with the reduced tracker settings of the tests
+(``tests/clips.py`` ``FAST_PARAMS``) when asked.
+
+The dependency is one-way: the benchmarks use the tests' fixtures (``tests/clips.py``,
+``tests/browser.py``), the tests import nothing from ``bench/`` (they load a benchmark
+script by path only to test it); ``free_port`` is the app's (``app.settings``).
 
 Not a benchmark itself. The bench scripts put the repository root on ``sys.path`` and
 ``from bench._server import Server`` (``bench/`` is a plain folder, found as a namespace
@@ -12,7 +16,6 @@ from __future__ import annotations
 
 import json
 import os
-import socket
 import subprocess
 import sys
 import time
@@ -22,6 +25,7 @@ from typing import IO, Any
 
 import httpx
 
+from app.settings import free_port  # noqa: F401  (debugger_latency imports it from here)
 from tests.clips import FAST_PARAMS  # the tests' fast tracker settings, as JSON-able kwargs
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -43,12 +47,6 @@ settings = Settings(
 )
 uvicorn.run(create_app(settings), host="127.0.0.1", port=settings.port, log_level="warning")
 """
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
 
 
 class Server:

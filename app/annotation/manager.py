@@ -52,6 +52,7 @@ from app.db import (
 )
 from app.deps import Services
 from app.errors import ApiError
+from app.runs_service import check_weights, queue_run
 from app.storage import new_id
 from app.tracks import TrackEntry, merge_track
 from tracker_core.params import TrackerParams
@@ -86,8 +87,6 @@ def ensure_workflow(
 ) -> WorkflowRecord:
     """The video's workflow row, created (TIMR MT, seed 0, default weights, ``track``) or
     updated."""
-    from app.routers.runs import _weights  # the runs router checks weight names
-
     wf = services.store.get_workflow(video.id)
     if wf is None:
         wf = WorkflowRecord(video.id, "timr-mt", 0, "default", 0, time.time())
@@ -95,7 +94,7 @@ def ensure_workflow(
         wf,
         tracker=tracker or wf.tracker,
         seed=wf.seed if seed is None else seed,
-        weights=wf.weights if weights is None else _weights(services, weights),
+        weights=wf.weights if weights is None else check_weights(services, weights),
         method=method or wf.method,
         merge=merge or wf.merge,
     )
@@ -203,11 +202,9 @@ def _reusable(
 ) -> tuple[str | None, str | None]:
     """Runs of the replaced segments ``gone`` that can be ``seg``'s passes (see the module
     doc): (forward, backward), None where there is none."""
-    from app.routers.runs import _weights
-
     if seg.method != "track":
         return None, None
-    weights = _weights(services, wf.weights)
+    weights = check_weights(services, wf.weights)
 
     def covering(run_id: str | None, direction: str, at: int, box: XYWH) -> str | None:
         """``run_id`` if it went through frame ``at`` with ``box`` and traced seg's frames
@@ -257,20 +254,18 @@ def _queue_passes(
 ) -> SegmentRecord:
     """The segment with its forward and backward runs queued (none when interpolated);
     ``reuse``: (forward, backward) runs to take over instead of queueing new ones."""
-    from app.routers.runs import _queue_run, _weights
-
     if seg.method != "track":
         return replace(seg, forward_run=None, backward_run=None)
     a, b = seg.start_frame, seg.end_frame
     mode: Literal["mt", "st"] = "st" if seg.tracker == "timr-st" else "mt"
-    weights = _weights(services, wf.weights)
+    weights = check_weights(services, wf.weights)
     fwd, bwd = reuse
     if seg.start_box is not None and fwd is None:  # forward over a .. b-1 (a: the init)
-        fwd = _queue_run(
+        fwd = queue_run(
             services, video, a, seg.start_box, mode, wf.seed, weights, b - a, None, seg.tracker
         ).id
     if seg.end_box is not None and bwd is None:  # backward over b .. a+1
-        bwd = _queue_run(
+        bwd = queue_run(
             services,
             video,
             b,

@@ -27,7 +27,7 @@ def start_run(s: Session) -> None:
     """'Start run from this frame' with the selected box and the panel's options."""
     if s.video is None:
         raise ApiError(422, "no video selected")
-    from app.routers.runs import start_run as api_start_run
+    from app.runs_service import start_run as api_start_run
 
     box = require_selection(s)
     panel = s.panel
@@ -52,7 +52,7 @@ def correct(s: Session) -> None:
     """'Correct run here': a keyframe, then a new run from it, which the tab follows."""
     if s.run is None:
         raise ApiError(422, "select the run to correct first")
-    from app.routers.runs import correct as api_correct
+    from app.runs_service import correct as api_correct
 
     box = require_selection(s)
     run = s.host.call(api_correct, s.services, s.run.id, s.frame, box)

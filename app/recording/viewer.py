@@ -28,7 +28,6 @@ import logging
 import os
 import re
 import shutil
-import socket
 import subprocess
 import tempfile
 import threading
@@ -38,6 +37,8 @@ import urllib.request
 from pathlib import Path
 
 import rerun
+
+from app.settings import free_port
 
 log = logging.getLogger(__name__)
 
@@ -78,12 +79,6 @@ def rerun_binary() -> Path:
     return Path(rerun_cli.__file__).parent / "rerun"
 
 
-def _free_port() -> int:
-    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
-
-
 def _fetch(url: str, timeout: float) -> tuple[bytes, dict[str, str]]:
     req = urllib.request.Request(url, headers={"Accept-Encoding": "identity"})
     with urllib.request.urlopen(req, timeout=timeout) as resp:  # noqa: S310 (loopback URL)
@@ -108,7 +103,7 @@ def extract(dest: Path, timeout: float = 120.0) -> Path:
     binary = rerun_binary()
     if not binary.is_file():
         raise ViewerUnavailable(f"rerun-sdk ships no viewer binary at {binary}")
-    port = _free_port()
+    port = free_port()
     base = f"http://127.0.0.1:{port}/"
     env = dict(os.environ, CI="1", TELEMETRY_ENABLED="false")  # no usage analytics, no OTEL
     cmd = [

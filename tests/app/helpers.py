@@ -19,8 +19,7 @@ import uvicorn
 from fastapi.testclient import TestClient
 
 from app.main import create_app
-from app.settings import Settings
-from bench._server import free_port  # noqa: F401  (the app tests import it from here)
+from app.settings import Settings, free_port  # noqa: F401  (the app tests import it from here)
 from tests.clips import FAST  # noqa: F401  (the app tests import it from here)
 from tracker_core.synthetic import SyntheticConfig, make_sequence, write_video
 

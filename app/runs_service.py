@@ -1,0 +1,138 @@
+"""Queueing tracking runs: the service the runs router, the segment workflow
+(:mod:`app.annotation.manager`) and the viser debugger share. Call on the event loop;
+bad input raises :class:`~app.errors.ApiError`."""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Sequence
+from typing import Literal
+
+from app.db import AnnotationRecord, Direction, RunOptions, RunRecord, Tracker, VideoRecord
+from app.deps import Services
+from app.errors import ApiError
+from app.storage import new_id
+from app.validation import check_box, check_frame, require_run, require_video
+from tracker_core.models import RANDOM_WEIGHTS
+
+#: Runs that may wait in the queue at once (more: 429).
+MAX_QUEUED = 100
+
+
+def check_weights(services: Services, name: str | None) -> str:
+    if name is None or name == "default":
+        return "default"
+    if name in RANDOM_WEIGHTS:  # no offline training ("random-vggm": on another trunk)
+        return name
+    if services.data.weights_path(name) is None:
+        raise ApiError(422, f"unknown weights {name!r}: put checkpoints in DATA/weights")
+    return name
+
+
+def queue_run(
+    services: Services,
+    video: VideoRecord,
+    start_frame: int,
+    box: tuple[float, float, float, float],
+    mode: Literal["mt", "st"],
+    seed: int,
+    weights: str,
+    frames_total: int,
+    parent_id: str | None = None,
+    tracker: Tracker | None = None,
+    direction: Direction = "forward",
+) -> RunRecord:
+    """Insert a queued run and hand it to the workers (on the event loop). ``tracker``
+    (None: TIMR in ``mode``) and ``direction`` go to the run's options row."""
+    if services.store.count_runs("queued") >= MAX_QUEUED:
+        raise ApiError(429, f"{MAX_QUEUED} runs are already queued; wait or cancel some")
+    run = RunRecord(
+        id=new_id(),
+        video_id=video.id,
+        status="queued",
+        mode=mode,
+        seed=seed,
+        weights=weights,
+        start_frame=start_frame,
+        box=box,
+        frames_total=frames_total,
+        frames_done=0,
+        last_frame=None,
+        fps=None,
+        error=None,
+        parent_id=parent_id,
+        resumed_at=(),
+        created_at=time.time(),
+        started_at=None,
+        finished_at=None,
+    )
+    services.store.add_run(run)
+    if tracker is not None or direction != "forward":
+        default: Tracker = "timr-st" if mode == "st" else "timr-mt"
+        services.store.put_run_options(RunOptions(run.id, tracker or default, direction))
+    services.hub.open(run.id)
+    services.runs.submit(run.id)
+    return run
+
+
+def start_run(
+    services: Services,
+    video_id: str,
+    box: Sequence[float],
+    start_frame: int = 0,
+    mode: Literal["mt", "st"] = "mt",
+    seed: int = 0,
+    weights: str | None = None,
+    max_frames: int | None = None,
+    tracker: Tracker | None = None,
+    direction: Direction = "forward",
+) -> RunRecord:
+    """Validate and queue a run (``POST /api/runs``; the viser debugger calls it too).
+    Call on the event loop; raises :class:`ApiError` for bad input. A ``timr-*`` tracker
+    sets the mode; a backward run tracks from ``start_frame`` down to frame 0."""
+    video = require_video(services, video_id)
+    check_frame(start_frame, video, "start_frame")
+    checked = check_box(box, video)
+    if tracker in ("timr-mt", "timr-st"):
+        mode = "mt" if tracker == "timr-mt" else "st"
+    total = video.frames - start_frame if direction == "forward" else start_frame + 1
+    if max_frames is not None:
+        total = min(total, max_frames)
+    weights = check_weights(services, weights)
+    return queue_run(
+        services, video, start_frame, checked, mode, seed, weights, total, None, tracker, direction
+    )
+
+
+def correct(services: Services, run_id: str, frame: int, box: Sequence[float]) -> RunRecord:
+    """The correction workflow (``POST /api/runs/{id}/correct``; the viser debugger calls it
+    too): keyframe ``box`` on ``frame``, then a new run from there. On the event loop."""
+    run = require_run(services, run_id)
+    video = require_video(services, run.video_id)
+    check_frame(frame, video)
+    checked = check_box(box, video)
+    weights = check_weights(services, run.weights)
+    keyframe = AnnotationRecord(video.id, frame, checked, time.time())
+    services.store.put_annotation(keyframe)
+    options = services.store.get_run_options(run.id)
+    tracker = None if options is None else options.tracker
+    if options is not None and options.direction == "backward":
+        end = run.start_frame - run.frames_total  # one before its last frame
+        total = frame - end if frame > end else frame + 1
+        return queue_run(
+            services,
+            video,
+            frame,
+            checked,
+            run.mode,
+            run.seed,
+            weights,
+            total,
+            run.id,
+            tracker,
+            "backward",
+        )
+    end = run.end_frame if frame < run.end_frame else video.frames
+    return queue_run(
+        services, video, frame, checked, run.mode, run.seed, weights, end - frame, run.id, tracker
+    )
