@@ -63,6 +63,12 @@ class TrackerParams:
     # ours (issue 12): MDNet positives (IoU >= positive_iou) around the accepted box, stored
     # beside the visited boxes (the thesis' only positives, which trail the refinement path)
     frame_positives: int = 32
+    # ours (issue 12 round 4): of the frame's negatives, this many are the most target-like
+    # (Confidence-Net score) of ``frame_negative_pool`` drawn ones, the rest random: a
+    # similar object near the target (another jogger) enters the memories as a negative
+    # while it is still apart from the target. 0: all random (py-MDNet).
+    frame_hard_negatives: int = 0
+    frame_negative_pool: int = 64
     positive_iou: float = 0.7  # SPEC: positives IoU >= 0.7
     negative_iou: float = 0.3  # SPEC: negatives IoU <= 0.3
     # --- memories and updates (3.5.3, Algorithm 1 lines 20-22)
@@ -134,6 +140,10 @@ class TrackerParams:
             raise ValueError("confidence_threshold must be in (0, 1)")
         if self.proposals < 0 or (self.proposals and not 1 <= self.proposal_top <= self.proposals):
             raise ValueError("proposals must be >= 0 and 1 <= proposal_top <= proposals")
+        if not 0 <= self.frame_hard_negatives <= self.frame_negatives:
+            raise ValueError("frame_hard_negatives must be in [0, frame_negatives]")
+        if self.frame_negative_pool < self.frame_negatives:
+            raise ValueError("frame_negative_pool must be >= frame_negatives")
         if self.update_lag < 0:
             raise ValueError("update_lag must be >= 0")
         if self.failure_update_gap < 1:

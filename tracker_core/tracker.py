@@ -283,6 +283,7 @@ class TIMRTracker:
         )
         self._memories.push(keep)
         self._box = target
+        self._failure_streak = 0
         self._frame_index = index
         _, conf = self._score(self._features(ff, target))
         total = time.perf_counter() - t_start
@@ -462,7 +463,10 @@ class TIMRTracker:
             p.update_negative_trans,
             p.update_negative_scale,
         )
-        neg = neg[self._covered(ff, neg)][: p.frame_negatives]
+        neg = neg[self._covered(ff, neg)]
+        if p.frame_hard_negatives:
+            neg = self._hardest_first(ff, neg[: p.frame_negative_pool], p.frame_hard_negatives)
+        neg = neg[: p.frame_negatives]
         if p.frame_positives:
             pos = sampling.positive_samples(rng, box, p.frame_positives, p.positive_iou)
             visited = np.vstack([visited, pos[self._covered(ff, pos)]])
@@ -476,10 +480,20 @@ class TIMRTracker:
             negatives=feats[n_t + n_p :].half(),
         )
 
+    def _hardest_first(self, ff: _FrameFeatures, boxes: np.ndarray, k: int) -> np.ndarray:
+        """``boxes`` with the ``k`` the Confidence-Net scores highest moved to the front."""
+        if len(boxes) <= k:
+            return boxes
+        _, scores = self._score(self._features(ff, boxes))
+        top = scores.topk(k).indices.numpy()
+        rest = np.setdiff1d(np.arange(len(boxes)), top)
+        return boxes[np.concatenate([top, rest])]
+
     def _propose(self, ff: _FrameFeatures, around: np.ndarray) -> RedetectionTrace:
         """Score gaussian candidates (``around`` first) and start from the top ones' mean."""
         p = self.params
         w, h = self._frame_size
+
         cand = sampling.gaussian_samples(
             self._rng, around, p.proposals - 1, p.proposal_trans, p.proposal_scale
         )

@@ -333,3 +333,18 @@ def test_unconverged_loop_keeps_its_start_box(easy, monkeypatch):
 def test_lag_must_not_be_negative():
     with pytest.raises(ValueError, match="update_lag"):
         TrackerParams(update_lag=-1)
+
+
+def test_hard_frame_negatives_are_the_most_target_like_of_their_pool(initialised):
+    from tracker_core.tracker import _FrameFeatures
+
+    tracker = initialised
+    boxes = np.array([[100.0 + 10 * i, 100.0, 40.0, 60.0] for i in range(12)])
+    ff = _FrameFeatures(np.zeros((360, 480, 3), np.uint8), boxes[0], [])
+    _, scores = tracker._score(tracker._features(ff, boxes))
+    ordered = tracker._hardest_first(ff, boxes, 3)
+    top = np.argsort(-scores.numpy())[:3]
+    np.testing.assert_array_equal(np.sort(ordered[:3], axis=0), np.sort(boxes[top], axis=0))
+    assert sorted(map(tuple, ordered)) == sorted(map(tuple, boxes))  # a reordering, no loss
+    with pytest.raises(ValueError, match="frame_hard_negatives"):
+        TrackerParams(frame_hard_negatives=16)
