@@ -329,6 +329,8 @@ class TIMRTracker:
         # Lines 5-10: iterate refinements.
         t0 = time.perf_counter()
         iterations, box, conf, unconverged = self._refine(ff, refine_from)
+        if proposals is not None:
+            proposals.scores[proposals.chosen] = iterations[0].confidence
         t_refine = time.perf_counter() - t0 - (ff.seconds - feat_propose)
         feat_refine = ff.seconds
         # Lines 12-16: accept and remember.
@@ -493,7 +495,6 @@ class TIMRTracker:
         """Score gaussian candidates (``around`` first) and start from the top ones' mean."""
         p = self.params
         w, h = self._frame_size
-
         cand = sampling.gaussian_samples(
             self._rng, around, p.proposals - 1, p.proposal_trans, p.proposal_scale
         )
@@ -501,10 +502,10 @@ class TIMRTracker:
         _, scores = self._score(self._features(ff, cand))
         top = scores.topk(p.proposal_top).indices.numpy()
         mean = clip_cxcywh(cand[top].mean(axis=0, keepdims=True), w, h)
-        _, mean_score = self._score(self._features(ff, mean))
+        # the mean's score is the refinement's first (same box, same map): track() fills it in
         return RedetectionTrace(
             candidates=np.vstack([cand, mean]),
-            scores=np.append(scores.numpy(), mean_score.numpy()).astype(np.float32),
+            scores=np.append(scores.numpy(), np.nan).astype(np.float32),
             chosen=len(cand),
             search_scale=p.proposal_trans,
         )
