@@ -63,11 +63,14 @@ class TrackerParams:
     # ours (issue 12): MDNet positives (IoU >= positive_iou) around the accepted box, stored
     # beside the visited boxes (the thesis' only positives, which trail the refinement path)
     frame_positives: int = 32
-    # ours (issue 12 round 4): of the frame's negatives, this many are the most target-like
+    # ours (issue 12 round 4): of the frame's negatives, up to this many are the most target-like
     # (Confidence-Net score) of ``frame_negative_pool`` drawn ones, the rest random: a
-    # similar object near the target (another jogger) enters the memories as a negative
-    # while it is still apart from the target. 0: all random (py-MDNet).
-    frame_hard_negatives: int = 0
+    # similar object near the target (another person) enters the memories as a negative
+    # while it is still apart from the target. 0: all random (py-MDNet). 10: validation
+    # (11 held-out-or-training data/train targets, full length, 3 seeds) 0.609 +- 0.026
+    # against 0.603 +- 0.031 with 5 and 0.591 +- 0.006 with 0 (Human3 0.45 against 0.15);
+    # ~2.5 ms a frame more (one more scoring pass), docs/results.md round 4.
+    frame_hard_negatives: int = 10
     frame_negative_pool: int = 64
     positive_iou: float = 0.7  # SPEC: positives IoU >= 0.7
     negative_iou: float = 0.3  # SPEC: negatives IoU <= 0.3
@@ -140,8 +143,8 @@ class TrackerParams:
             raise ValueError("confidence_threshold must be in (0, 1)")
         if self.proposals < 0 or (self.proposals and not 1 <= self.proposal_top <= self.proposals):
             raise ValueError("proposals must be >= 0 and 1 <= proposal_top <= proposals")
-        if not 0 <= self.frame_hard_negatives <= self.frame_negatives:
-            raise ValueError("frame_hard_negatives must be in [0, frame_negatives]")
+        if self.frame_hard_negatives < 0:
+            raise ValueError("frame_hard_negatives must be >= 0")
         if self.frame_negative_pool < self.frame_negatives:
             raise ValueError("frame_negative_pool must be >= frame_negatives")
         if self.update_lag < 0:

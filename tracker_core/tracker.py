@@ -466,8 +466,9 @@ class TIMRTracker:
             p.update_negative_scale,
         )
         neg = neg[self._covered(ff, neg)]
-        if p.frame_hard_negatives:
-            neg = self._hardest_first(ff, neg[: p.frame_negative_pool], p.frame_hard_negatives)
+        hard = min(p.frame_hard_negatives, p.frame_negatives)
+        if hard:
+            neg = self._hardest_first(ff, neg[: p.frame_negative_pool], hard)
         neg = neg[: p.frame_negatives]
         if p.frame_positives:
             pos = sampling.positive_samples(rng, box, p.frame_positives, p.positive_iou)

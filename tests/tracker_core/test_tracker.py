@@ -347,4 +347,4 @@ def test_hard_frame_negatives_are_the_most_target_like_of_their_pool(initialised
     np.testing.assert_array_equal(np.sort(ordered[:3], axis=0), np.sort(boxes[top], axis=0))
     assert sorted(map(tuple, ordered)) == sorted(map(tuple, boxes))  # a reordering, no loss
     with pytest.raises(ValueError, match="frame_hard_negatives"):
-        TrackerParams(frame_hard_negatives=16)
+        TrackerParams(frame_hard_negatives=-1)
