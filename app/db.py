@@ -13,7 +13,7 @@ import threading
 import time
 from collections.abc import Iterator
 from contextlib import contextmanager
-from dataclasses import dataclass, fields
+from dataclasses import dataclass, fields, replace
 from pathlib import Path
 from typing import Any, Literal
 
@@ -177,7 +177,15 @@ CREATE TABLE IF NOT EXISTS annotation_workflows (
     revision INTEGER NOT NULL DEFAULT 0,
     created_at REAL NOT NULL,
     method TEXT NOT NULL DEFAULT 'track' CHECK (method IN ('track', 'interpolate')),
-    merge TEXT NOT NULL DEFAULT 'crossfade'
+    merge TEXT NOT NULL DEFAULT 'crossfade',
+    learn_keyframes INTEGER NOT NULL
+);
+-- the user keyframes a TIMR run learns from besides its start (a JSON list of [frame, x, y,
+-- w, h]), chosen when it is queued so that a resume learns the same ones
+CREATE TABLE IF NOT EXISTS run_keyframes (
+    run_id TEXT PRIMARY KEY REFERENCES runs(id) ON DELETE CASCADE,
+    learn INTEGER NOT NULL,
+    keyframes TEXT NOT NULL
 );
 CREATE TABLE IF NOT EXISTS annotation_segments (
     id TEXT PRIMARY KEY,
@@ -198,6 +206,12 @@ CREATE INDEX IF NOT EXISTS segments_by_video ON annotation_segments (video_id, s
 Tracker = Literal["timr-mt", "timr-st", "csrt"]
 MergeRule = Literal["crossfade", "switch", "nearest", "confidence", "forward"]
 Direction = Literal["forward", "backward"]
+XYWH = tuple[float, float, float, float]
+#: How many of the video's other user keyframes a TIMR run learns from when it starts (the
+#: nearest ones to its start frame; 0: off). Bounded so a pass starts quickly: each costs a
+#: frame's features and samples, and the learning is one update of conv4-fc9 for all.
+LEARN_KEYFRAMES = 0
+MAX_LEARN_KEYFRAMES = 16
 
 
 @dataclass(frozen=True, slots=True)
@@ -209,6 +223,8 @@ class RunOptions:
     run_id: str
     tracker: Tracker
     direction: Direction
+    learn_keyframes: int = 0  # the cap it was queued with (corrections inherit it)
+    keyframes: tuple[tuple[int, XYWH], ...] = ()  # (frame, box) it learns from, nearest first
 
 
 @dataclass(frozen=True, slots=True)
@@ -224,6 +240,7 @@ class WorkflowRecord:
     created_at: float
     method: Literal["track", "interpolate"] = "track"  # of segments no earlier one covered
     merge: MergeRule = "crossfade"  # how forward and backward passes combine
+    learn_keyframes: int = LEARN_KEYFRAMES  # passes learn from this many other keyframes
 
 
 @dataclass(frozen=True, slots=True)
@@ -269,10 +286,26 @@ class AnnotationStoreMixin:
                 "INSERT OR REPLACE INTO run_options (run_id, tracker, direction) VALUES (?, ?, ?)",
                 (options.run_id, options.tracker, options.direction),
             )
+            c.execute("DELETE FROM run_keyframes WHERE run_id = ?", (options.run_id,))
+            if options.learn_keyframes:
+                keys = [[f, *box] for f, box in options.keyframes]
+                c.execute(
+                    "INSERT INTO run_keyframes (run_id, learn, keyframes) VALUES (?, ?, ?)",
+                    (options.run_id, options.learn_keyframes, json.dumps(keys)),
+                )
 
     def get_run_options(self, run_id: str) -> RunOptions | None:
         rows = self._query("SELECT * FROM run_options WHERE run_id = ?", (run_id,))
-        return RunOptions(**dict(rows[0])) if rows else None
+        if not rows:
+            return None
+        options = RunOptions(**dict(rows[0]))
+        keys = self._query("SELECT * FROM run_keyframes WHERE run_id = ?", (run_id,))
+        if not keys:
+            return options
+        frames = tuple(
+            (int(k[0]), tuple(float(v) for v in k[1:5])) for k in json.loads(keys[0]["keyframes"])
+        )
+        return replace(options, learn_keyframes=int(keys[0]["learn"]), keyframes=frames)  # type: ignore[arg-type]
 
     def get_workflow(self, video_id: str) -> WorkflowRecord | None:
         rows = self._query("SELECT * FROM annotation_workflows WHERE video_id = ?", (video_id,))
@@ -282,8 +315,8 @@ class AnnotationStoreMixin:
         with self._tx() as c:
             c.execute(
                 "INSERT OR REPLACE INTO annotation_workflows "
-                "(video_id, tracker, seed, weights, revision, created_at, method, merge) "
-                "VALUES (?, ?, ?, ?, ?, ?, ?, ?)",
+                "(video_id, tracker, seed, weights, revision, created_at, method, merge, "
+                "learn_keyframes) VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?)",
                 (
                     wf.video_id,
                     wf.tracker,
@@ -293,6 +326,7 @@ class AnnotationStoreMixin:
                     wf.created_at,
                     wf.method,
                     wf.merge,
+                    wf.learn_keyframes,
                 ),
             )
 
@@ -357,6 +391,11 @@ class Store(AnnotationStoreMixin):
                         f"ALTER TABLE annotation_workflows ADD COLUMN {col} TEXT NOT NULL "
                         f"DEFAULT '{default}'"
                     )
+            if "learn_keyframes" not in cols:
+                self._conn.execute(
+                    "ALTER TABLE annotation_workflows ADD COLUMN learn_keyframes INTEGER NOT NULL "
+                    f"DEFAULT {LEARN_KEYFRAMES}"
+                )
             self._conn.execute(f"PRAGMA user_version={SCHEMA_VERSION}")
 
     def close(self) -> None:

@@ -191,6 +191,8 @@ class RunManager:
         sequence = open_sequence(self._data, video)
         try:
             stepper, header = _make_stepper(options, run, weights, self._settings, video)
+            if isinstance(stepper, _TimrStepper):
+                stepper.keyframes = [(f, Box.from_xywh(*b), sequence) for f, b in options.keyframes]
             trace = self._data.trace_path(run.id)
             boxes: list[tuple[float, float, float, float]] = []
             start, box = run.start_frame, Box.from_xywh(*run.box)
@@ -332,11 +334,27 @@ def ordered_frames(sequence: Sequence, indices: list[int]) -> Iterator[tuple[int
 
 
 class _TimrStepper:
+    """TIMR: initialised on the start frame, then (``keyframes``: the run's options) learning
+    from the user's other keyframes; that learning's time counts in the first frame's."""
+
     def __init__(self, tracker: TIMRTracker) -> None:
         self.tracker = tracker
+        self.keyframes: list[tuple[int, Box, Sequence]] = []
 
     def init(self, frame: np.ndarray, box: Box, index: int) -> FrameTrace:
-        return self.tracker.initialize(frame, box, index)
+        first = self.tracker.initialize(frame, box, index)
+        if not self.keyframes:
+            return first
+        t0 = time.perf_counter()
+        learnt = self.tracker.learn_keyframes([(seq.frame(f), b) for f, b, seq in self.keyframes])
+        seconds = time.perf_counter() - t0
+        assert learnt is not None
+        timings = dataclasses.replace(
+            first.timings,
+            update=first.timings.update + learnt.seconds,
+            total=first.timings.total + seconds,
+        )
+        return dataclasses.replace(first, timings=timings)
 
     def step(self, frame: np.ndarray, index: int) -> FrameTrace:
         return self.tracker.track(frame, index)
@@ -393,7 +411,11 @@ def _make_stepper(
     if options.tracker in ("timr-mt", "timr-st"):
         mode: Mode = "mt" if options.tracker == "timr-mt" else "st"
         setup = create_tracker(mode, weights, run.seed, settings.tracker_params)
-        return _TimrStepper(setup.tracker), trace_header(setup, source, run.start_frame)
+        header = trace_header(setup, source, run.start_frame)
+        if options.keyframes:  # what it learns from besides its start, nearest first
+            keys = [{"frame": f, "box": list(b)} for f, b in options.keyframes]
+            header = dataclasses.replace(header, model={**header.model, "keyframes": keys})
+        return _TimrStepper(setup.tracker), header
     peer = make_peer(options.tracker, seed=run.seed)
     header = TraceHeader(
         mode=options.tracker,

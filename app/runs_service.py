@@ -8,7 +8,16 @@ import time
 from collections.abc import Sequence
 from typing import Literal
 
-from app.db import AnnotationRecord, Direction, RunOptions, RunRecord, Tracker, VideoRecord
+from app.db import (
+    LEARN_KEYFRAMES,
+    XYWH,
+    AnnotationRecord,
+    Direction,
+    RunOptions,
+    RunRecord,
+    Tracker,
+    VideoRecord,
+)
 from app.deps import Services
 from app.errors import ApiError
 from app.storage import new_id
@@ -41,9 +50,13 @@ def queue_run(
     parent_id: str | None = None,
     tracker: Tracker | None = None,
     direction: Direction = "forward",
+    learn_keyframes: int = LEARN_KEYFRAMES,
+    keyframes: tuple[tuple[int, XYWH], ...] | None = None,
 ) -> RunRecord:
     """Insert a queued run and hand it to the workers (on the event loop). ``tracker``
-    (None: TIMR in ``mode``) and ``direction`` go to the run's options row."""
+    (None: TIMR in ``mode``), ``direction`` and the keyframes a TIMR run learns from
+    (``keyframes``, or :func:`nearest_keyframes` up to ``learn_keyframes``) go to the run's
+    options row."""
     if services.store.count_runs("queued") >= MAX_QUEUED:
         raise ApiError(429, f"{MAX_QUEUED} runs are already queued; wait or cancel some")
     run = RunRecord(
@@ -67,12 +80,32 @@ def queue_run(
         finished_at=None,
     )
     services.store.add_run(run)
-    if tracker is not None or direction != "forward":
-        default: Tracker = "timr-st" if mode == "st" else "timr-mt"
-        services.store.put_run_options(RunOptions(run.id, tracker or default, direction))
+    default: Tracker = "timr-st" if mode == "st" else "timr-mt"
+    tracker = tracker or default
+    keys: tuple[tuple[int, XYWH], ...] = ()
+    if keyframes is not None:
+        keys = keyframes
+    elif tracker != "csrt":  # the peers ignore it
+        keys = nearest_keyframes(
+            services.store.list_annotations(video.id), start_frame, learn_keyframes
+        )
+    services.store.put_run_options(RunOptions(run.id, tracker, direction, learn_keyframes, keys))
     services.hub.open(run.id)
     services.runs.submit(run.id)
     return run
+
+
+def nearest_keyframes(
+    annotations: Sequence[AnnotationRecord], start_frame: int, limit: int
+) -> tuple[tuple[int, XYWH], ...]:
+    """The ``limit`` user keyframes nearest to ``start_frame`` (not on it: the run starts
+    there), nearest first, the earlier one first at equal distance: what a TIMR run learns
+    from besides its start (``TIMRTracker.learn_keyframes``)."""
+    others = sorted(
+        (a for a in annotations if a.frame != start_frame),
+        key=lambda a: (abs(a.frame - start_frame), a.frame),
+    )
+    return tuple((a.frame, a.box) for a in others[: max(0, limit)])
 
 
 def start_run(
@@ -86,6 +119,7 @@ def start_run(
     max_frames: int | None = None,
     tracker: Tracker | None = None,
     direction: Direction = "forward",
+    learn_keyframes: int = LEARN_KEYFRAMES,
 ) -> RunRecord:
     """Validate and queue a run (``POST /api/runs``; the viser debugger calls it too).
     Call on the event loop; raises :class:`ApiError` for bad input. A ``timr-*`` tracker
@@ -100,7 +134,18 @@ def start_run(
         total = min(total, max_frames)
     weights = check_weights(services, weights)
     return queue_run(
-        services, video, start_frame, checked, mode, seed, weights, total, None, tracker, direction
+        services,
+        video,
+        start_frame,
+        checked,
+        mode,
+        seed,
+        weights,
+        total,
+        None,
+        tracker,
+        direction,
+        learn_keyframes,
     )
 
 
@@ -116,6 +161,7 @@ def correct(services: Services, run_id: str, frame: int, box: Sequence[float]) -
     services.store.put_annotation(keyframe)
     options = services.store.get_run_options(run.id)
     tracker = None if options is None else options.tracker
+    learn = LEARN_KEYFRAMES if options is None else options.learn_keyframes
     if options is not None and options.direction == "backward":
         end = run.start_frame - run.frames_total  # one before its last frame
         total = frame - end if frame > end else frame + 1
@@ -131,8 +177,20 @@ def correct(services: Services, run_id: str, frame: int, box: Sequence[float]) -
             run.id,
             tracker,
             "backward",
+            learn,
         )
     end = run.end_frame if frame < run.end_frame else video.frames
     return queue_run(
-        services, video, frame, checked, run.mode, run.seed, weights, end - frame, run.id, tracker
+        services,
+        video,
+        frame,
+        checked,
+        run.mode,
+        run.seed,
+        weights,
+        end - frame,
+        run.id,
+        tracker,
+        "forward",
+        learn,
     )

@@ -7,7 +7,15 @@ from typing import Annotated, Literal
 
 from pydantic import BaseModel, ConfigDict, Field
 
-from app.db import AnnotationRecord, RunOptions, RunRecord, RunStatus, VideoRecord
+from app.db import (
+    LEARN_KEYFRAMES,
+    MAX_LEARN_KEYFRAMES,
+    AnnotationRecord,
+    RunOptions,
+    RunRecord,
+    RunStatus,
+    VideoRecord,
+)
 from app.storage import ID_PATTERN
 
 Id = Annotated[str, Field(pattern=ID_PATTERN, description="a server-made id")]
@@ -23,6 +31,7 @@ BoxXYWH = Annotated[
 ]
 FrameIndex = Annotated[int, Field(ge=0, le=10_000_000)]
 Seed = Annotated[int, Field(ge=0, le=2**32 - 1)]
+LearnKeyframes = Annotated[int, Field(ge=0, le=MAX_LEARN_KEYFRAMES)] | None
 TrackerName = Literal["timr-mt", "timr-st", "csrt"]
 MergeName = Literal["crossfade", "switch", "nearest", "confidence", "forward"]
 
@@ -91,6 +100,12 @@ class RunCreate(_Strict):
         description="backward: track from start_frame down to frame 0 (the frames fed to "
         "the tracker in reverse; boxes keep their frame indices)",
     )
+    learn_keyframes: LearnKeyframes = Field(
+        None,
+        description="TIMR learns from this many of the video's other user keyframes (the "
+        f"nearest to start_frame) besides its start; 0: off; null: {LEARN_KEYFRAMES}. "
+        "Corrections of the run inherit it; CSRT ignores it",
+    )
 
 
 class GroundTruthScores(BaseModel):
@@ -126,6 +141,11 @@ class RunOut(BaseModel):
     error: str | None
     parent_id: str | None
     resumed_at: list[int]
+    learn_keyframes: int = Field(0, description="the cap it was queued with")
+    learnt_keyframes: list[int] = Field(
+        default_factory=list,
+        description="the user keyframes (frames) it learns from when it starts, nearest first",
+    )
     created_at: float
     started_at: float | None
     finished_at: float | None
@@ -140,6 +160,9 @@ class RunOut(BaseModel):
     def from_record(cls, r: RunRecord, options: RunOptions | None = None) -> RunOut:
         out = cls.model_validate(r)
         out.tracker = options.tracker if options else ("timr-st" if r.mode == "st" else "timr-mt")
+        if options is not None:
+            out.learn_keyframes = options.learn_keyframes
+            out.learnt_keyframes = [f for f, _ in options.keyframes]
         if options is not None and options.direction == "backward":
             out.direction = "backward"
             out.end_frame = r.start_frame - r.frames_total  # one before the last frame
@@ -225,6 +248,11 @@ class WorkflowIn(_Strict):
         description="how a segment's forward and backward passes combine: crossfade "
         "(default; see app.annotation.merge), switch, nearest, confidence, forward",
     )
+    learn_keyframes: LearnKeyframes = Field(
+        None,
+        description="each TIMR pass learns from this many of the other keyframes (the "
+        f"nearest to where it starts) besides its own; 0: off (new workflows: {LEARN_KEYFRAMES})",
+    )
 
 
 class WorkflowOut(BaseModel):
@@ -234,6 +262,7 @@ class WorkflowOut(BaseModel):
     weights: str
     method: Literal["track", "interpolate"]
     merge: MergeName
+    learn_keyframes: int
     revision: int
 
 

@@ -35,6 +35,9 @@ not run to the end of the video after each correction. Workflows:
   frames inspected, the corrections, and the frames still wrong (IoU < 0.5) at the end,
   i.e. missed.
 
+``--learn-keyframes N`` sets how many other keyframes each TIMR run learns from (0: off;
+results named ``WORKFLOW+kfN``; without it the server's default).
+
 ``interpolate`` and ``csrt`` are deterministic and run once (seed 0); the TIMR workflows
 run once per seed. Results are written to ``--json`` after every sequence (a partial run
 keeps what it finished; ``--resume`` skips what the file already holds)::
@@ -261,8 +264,11 @@ def annotate(
     seed: int,
     review_budget: float,
     merge: str = "crossfade",
+    learn_keyframes: int | None = None,
 ) -> dict:
-    """One simulated annotation of ``seq``; the numbers of it."""
+    """One simulated annotation of ``seq``; the numbers of it. ``learn_keyframes``: how many
+    other keyframes a TIMR run learns from (None: the server's default)."""
+    learn = {} if learn_keyframes is None else {"learn_keyframes": learn_keyframes}
     gt = np.asarray(seq.groundtruth, dtype=np.float64)
     frames = valid_gt(gt)
     t0 = time.perf_counter()
@@ -283,7 +289,7 @@ def annotate(
             run = api.call(
                 "POST",
                 "/api/runs",
-                json={"video_id": vid, "box": box0, "start_frame": first, "seed": seed},
+                json={"video_id": vid, "box": box0, "start_frame": first, "seed": seed, **learn},
             )
             while True:
                 f, run_now = watch_forward(api, vid, run["id"], gt, frames)
@@ -309,7 +315,13 @@ def annotate(
             api.call(
                 "PUT",
                 f"/api/videos/{vid}/workflow",
-                json={"tracker": tracker, "seed": seed, "method": method, "merge": merge},
+                json={
+                    "tracker": tracker,
+                    "seed": seed,
+                    "method": method,
+                    "merge": merge,
+                    **learn,
+                },
             )
 
             queued: set[str] = set()
@@ -475,6 +487,13 @@ def main(argv: list[str] | None = None) -> int:
         choices=("crossfade", "switch", "nearest", "confidence", "forward"),
         help="the segment workflows' merge rule (results named WORKFLOW@RULE unless crossfade)",
     )
+    p.add_argument(
+        "--learn-keyframes",
+        type=int,
+        default=None,
+        help="TIMR runs learn from this many other keyframes (0: off; default: the server's); "
+        "the TIMR workflows' results are then named WORKFLOW+kfN",
+    )
     args = p.parse_args(argv)
     workflows = [w.strip() for w in args.workflows.split(",") if w.strip()]
     unknown = sorted(set(workflows) - set(WORKFLOWS))
@@ -499,6 +518,7 @@ def main(argv: list[str] | None = None) -> int:
         "iou_threshold": IOU_OK,
         "review_budget_per_100": args.review_budget,
         "first_box_counts": True,
+        "learn_keyframes": args.learn_keyframes,
         "not_run": [],
     }
 
@@ -526,13 +546,17 @@ def main(argv: list[str] | None = None) -> int:
                     if args.merge == "crossfade" or wf in ("forward", "interpolate")
                     else f"{wf}@{args.merge}"
                 )
+                if args.learn_keyframes is not None and wf in ("forward", "segments", "review"):
+                    key += f"+kf{args.learn_keyframes}"
                 entry = results.setdefault(key, {}).setdefault(
                     seq.name, {"frames": len(valid_gt(np.asarray(seq.groundtruth))), "runs": []}
                 )
                 for seed in seeds:
                     if any(r["seed"] == seed for r in entry["runs"]):
                         continue
-                    r = annotate(api, seq, wf, seed, args.review_budget, args.merge)
+                    r = annotate(
+                        api, seq, wf, seed, args.review_budget, args.merge, args.learn_keyframes
+                    )
                     entry["runs"].append(r)
                     print(
                         f"{seq.name} {key} seed {seed}: {r['corrections']} corrections "

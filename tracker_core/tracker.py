@@ -298,6 +298,69 @@ class TIMRTracker:
             timings=Timings(features=ff.seconds, memory=t_mem, update=update.seconds, total=total),
         )
 
+    def learn_keyframes(
+        self, keyframes: list[tuple[np.ndarray, Box]], iterations: int | None = None
+    ) -> UpdateTrace | None:
+        """Also learn from boxes given on other frames of the sequence (ours, issue 14: an
+        annotator's keyframes); call after :meth:`initialize`, before tracking.
+
+        Each ``(frame, box)`` gives first-frame-style samples, as many as the first frame
+        puts in the memories (``transform_batch`` transformation samples,
+        ``init_memory_positives`` positives, ``init_memory_negatives`` negatives at
+        ``init_negative_iou``), pushed into the long memory only (stamped with the current
+        frame, so they age like the first frame's, and at full size: the boxes are given,
+        not estimated). Then conv4-fc9 train ``iterations`` (default ``update_iterations``)
+        on the long memory with the first frame's optimiser. -> that update's trace (reason
+        ``first_frame``, memory ``long``), or None without keyframes (nothing changes, the
+        random stream included)."""
+        if self._box is None:
+            raise RuntimeError("call initialize() before learn_keyframes()")
+        if not keyframes:
+            return None
+        t0 = time.perf_counter()
+        p = self.params
+        if self._pending is not None:
+            self._apply_pending(self._frame_index)
+        w, h = self._frame_size
+        rng = self._rng
+        for frame, box in keyframes:
+            img = as_rgb(frame)
+            if img.shape[1] != w or img.shape[0] != h:
+                raise ValueError(
+                    f"keyframe size {img.shape[1]}x{img.shape[0]} differs from the first "
+                    f"frame's {w}x{h}"
+                )
+            target = clip_cxcywh(box.to_array(), w, h)[0]
+            ff = _FrameFeatures(img, target, [])
+            t_samples, t_labels = sampling.transform_batch(
+                rng, target, p.transform_batch, p.mode, p.sigma
+            )
+            pos = sampling.positive_samples(rng, target, p.init_memory_positives, p.positive_iou)
+            neg = sampling.negative_samples(
+                rng, target, p.init_memory_negatives, p.init_negative_iou
+            )
+            # one region, as on the first frame: the box's scale, covering all samples
+            self._features(ff, np.vstack([target[None], t_samples, pos, neg]))
+            region = ff.regions[0][0]
+            neg = neg[region.covers(neg, tolerance=0.5, cell_stride=p.cell_stride)]
+            self._memories.long.push(
+                FrameSamples(
+                    index=self._frame_index,
+                    transform_features=self._features(ff, t_samples).half(),
+                    transform_labels=torch.from_numpy(t_labels),
+                    positives=self._features(ff, pos).half(),
+                    negatives=self._features(ff, neg).half(),
+                )
+            )
+        frames = self._memories.long.frames()
+        n = p.update_iterations if iterations is None else iterations
+        draws = self._plan(sample_counts(frames), n, p.transform_batch)
+        trace = self._train(
+            collect(frames), draws, self._init_opt, "first_frame", "long", p.hard_negative_rescore
+        )
+        self._publish()
+        return dataclasses.replace(trace, seconds=time.perf_counter() - t0)
+
     def track(self, frame: np.ndarray, index: int | None = None) -> FrameTrace:
         """One frame of Algorithm 1 (lines 5-22)."""
         if self._box is None:

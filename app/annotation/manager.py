@@ -84,6 +84,7 @@ def ensure_workflow(
     weights: str | None = None,
     method: Method | None = None,
     merge: MergeRule | None = None,
+    learn_keyframes: int | None = None,
 ) -> WorkflowRecord:
     """The video's workflow row, created (TIMR MT, seed 0, default weights, ``track``) or
     updated."""
@@ -97,6 +98,7 @@ def ensure_workflow(
         weights=wf.weights if weights is None else check_weights(services, weights),
         method=method or wf.method,
         merge=merge or wf.merge,
+        learn_keyframes=wf.learn_keyframes if learn_keyframes is None else learn_keyframes,
     )
     if changed != wf or services.store.get_workflow(video.id) is None:
         services.store.put_workflow(changed)
@@ -262,7 +264,18 @@ def _queue_passes(
     fwd, bwd = reuse
     if seg.start_box is not None and fwd is None:  # forward over a .. b-1 (a: the init)
         fwd = queue_run(
-            services, video, a, seg.start_box, mode, wf.seed, weights, b - a, None, seg.tracker
+            services,
+            video,
+            a,
+            seg.start_box,
+            mode,
+            wf.seed,
+            weights,
+            b - a,
+            None,
+            seg.tracker,
+            "forward",
+            wf.learn_keyframes,
         ).id
     if seg.end_box is not None and bwd is None:  # backward over b .. a+1
         bwd = queue_run(
@@ -277,6 +290,7 @@ def _queue_passes(
             None,
             seg.tracker,
             "backward",
+            wf.learn_keyframes,
         ).id
     return replace(seg, forward_run=fwd, backward_run=bwd)
 

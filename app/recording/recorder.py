@@ -290,6 +290,10 @@ class TraceRecorder:
                 f"starts on frame {f}",
                 "INFO",
             )
+            learnt = h.model.get("keyframes") or []  # app.jobs: TIMR runs with keyframes
+            if learnt:
+                frames = ", ".join(str(k["frame"]) for k in learnt)
+                self._event(f"learnt the user keyframes on frames {frames}", "INFO")
         for note in self.context.notes.get(f, ()):
             self._event(note, "INFO")
         if self._candidates_shown and ft.redetection is None:

@@ -50,6 +50,7 @@ def _workflow_out(wf: WorkflowRecord) -> WorkflowOut:
         weights=wf.weights,
         method=wf.method,
         merge=wf.merge,
+        learn_keyframes=wf.learn_keyframes,
         revision=wf.revision,
     )
 
@@ -132,7 +133,14 @@ async def put_workflow(video_id: VideoId, body: WorkflowIn, services: ServicesDe
     video = require_video(services, video_id)
     with services.annotation.editing(video.id):
         wf = m.ensure_workflow(
-            services, video, body.tracker, body.seed, body.weights, body.method, body.merge
+            services,
+            video,
+            body.tracker,
+            body.seed,
+            body.weights,
+            body.method,
+            body.merge,
+            body.learn_keyframes,
         )
         m.sync(services, video, wf)  # keyframes stored before the workflow existed
     return _workflow_out(wf)

@@ -10,7 +10,7 @@ from fastapi.concurrency import run_in_threadpool
 from fastapi.responses import StreamingResponse
 
 from app import groundtruth
-from app.db import RESUMABLE, RunRecord
+from app.db import LEARN_KEYFRAMES, RESUMABLE, RunRecord
 from app.deps import Services, ServicesDep
 from app.errors import ApiError
 from app.events import EventLog, history, stream
@@ -46,6 +46,7 @@ async def create_run(body: RunCreate, services: ServicesDep) -> RunOut:
         body.max_frames,
         body.tracker,
         body.direction,
+        LEARN_KEYFRAMES if body.learn_keyframes is None else body.learn_keyframes,
     )
     return _out(services, run)
 
@@ -138,8 +139,8 @@ async def resume_run(run_id: RunId, services: ServicesDep) -> RunOut:
 
 @router.post("/{run_id}/rerun", status_code=201, response_model=RunOut, responses=_ERRORS)
 async def rerun(run_id: RunId, services: ServicesDep) -> RunOut:
-    """A new run with the same video, start frame, box, mode, seed, weights, tracker and
-    direction."""
+    """A new run with the same video, start frame, box, mode, seed, weights, tracker,
+    direction and learnt keyframes."""
     run = require_run(services, run_id)
     video = require_video(services, run.video_id)
     options = services.store.get_run_options(run.id)
@@ -155,6 +156,8 @@ async def rerun(run_id: RunId, services: ServicesDep) -> RunOut:
         parent_id=run.id,
         tracker=None if options is None else options.tracker,
         direction="forward" if options is None else options.direction,
+        learn_keyframes=0 if options is None else options.learn_keyframes,
+        keyframes=() if options is None else options.keyframes,  # the same ones
     )
     return _out(services, new)
 
