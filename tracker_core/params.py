@@ -63,14 +63,14 @@ class TrackerParams:
     # ours (issue 12): MDNet positives (IoU >= positive_iou) around the accepted box, stored
     # beside the visited boxes (the thesis' only positives, which trail the refinement path)
     frame_positives: int = 32
-    # ours (issue 12 round 4): of the frame's negatives, up to this many are the most target-like
-    # (Confidence-Net score) of ``frame_negative_pool`` drawn ones, the rest random: a
-    # similar object near the target (another person) enters the memories as a negative
-    # while it is still apart from the target. 0: all random (py-MDNet). 10: validation
-    # (11 held-out-or-training data/train targets, full length, 3 seeds) 0.609 +- 0.026
-    # against 0.603 +- 0.031 with 5 and 0.591 +- 0.006 with 0 (Human3 0.45 against 0.15);
-    # ~2.5 ms a frame more (one more scoring pass), docs/results.md round 4.
-    frame_hard_negatives: int = 10
+    # ours (issue 12 round 4): of the frame's negatives, up to this many are the most
+    # target-like (Confidence-Net score) of ``frame_negative_pool`` drawn ones, the rest
+    # random: a person beside the target enters the memories as a negative while the two
+    # are apart. 0 (py-MDNet, all random) stays the default: 10 scored 0.609 +- 0.026 on
+    # the data/train validation targets against 0.591 +- 0.006 (all of it on Human3) and
+    # 0.547 +- 0.016 on data/eval against 0.551 +- 0.016, for ~2.5 ms a frame more
+    # (docs/results.md, round 4).
+    frame_hard_negatives: int = 0
     frame_negative_pool: int = 64
     positive_iou: float = 0.7  # SPEC: positives IoU >= 0.7
     negative_iou: float = 0.3  # SPEC: negatives IoU <= 0.3
