@@ -87,6 +87,8 @@ CORE_RUNS = ("sgd", f"drop-{DEFAULT_RULE}", f"freeze-{DEFAULT_RULE}")
 MAIN_RUNS = tuple(dict.fromkeys((*CORE_RUNS, "drop-thesis", "drop-none")))
 #: Their second pass, after every configuration's first pass: the other rule variants.
 EXTRA_RUNS = tuple(r for r in ABLATION if r not in MAIN_RUNS)
+#: ResNet-50's second pass: every rule variant but the core runs' (its first pass).
+R50_EXTRA_RUNS = tuple(r for r in ABLATION if r not in CORE_RUNS)
 MNIST: dict[str, Any] = dict(epochs=60, warmup=5)  # thesis: 60 epochs, 5 warm-up, fixed lr
 ANIMAL: dict[str, Any] = dict(
     epochs=60, warmup=10, lr_steps=(20,)
@@ -114,7 +116,18 @@ PROTOCOL: tuple[Config, ...] = (
         for d, sched in (("mnist", MNIST), ("animal", ANIMAL))
     ),
     *(
-        Config("r50", "resnet50", d, None, 256, 1000, batch_size=32, runs=CORE_RUNS, **sched)
+        Config(
+            "r50",
+            "resnet50",
+            d,
+            None,
+            256,
+            1000,
+            batch_size=32,
+            runs=CORE_RUNS,
+            extra_runs=R50_EXTRA_RUNS,
+            **sched,
+        )
         for d, sched in (("mnist", MNIST), ("animal", ANIMAL))
     ),
     # Full width against the default 1/8 width on the same 64 images, batch and lr. lr 0.05
