@@ -457,6 +457,7 @@ def ablation_table(out: Path, configs: Sequence[Config]) -> str:
             "ΔA (pts)", "ΔA best (pts)", "units dropped", "first drop (epoch)"]  # fmt: skip
     lines = ["| " + " | ".join(cols) + " |", "|" + "---|" * len(cols)]
     summaries: dict[str, list[dict[str, Any]]] = {r: [] for r in rules}
+    tiers: dict[str, list[str]] = {r: [] for r in rules}
     for config in configs:
         if not set(rules) & set(config.extra_runs):
             continue
@@ -478,6 +479,7 @@ def ablation_table(out: Path, configs: Sequence[Config]) -> str:
                     c["first drop (epoch)"].values.append(min(d["dropped_at"].values()))
             if seeds:
                 summaries[run].append({"by_seed": by_seed})
+                tiers[run].append(config.tier)
                 seed_list = ",".join(map(str, seeds))
                 lines.append(row([label(config), config.data, run[5:], seed_list, *c.values()]))
     lines.append("")
@@ -485,6 +487,13 @@ def ablation_table(out: Path, configs: Sequence[Config]) -> str:
     for run, summary in summaries.items():
         if summary:
             lines.append("- " + headline(f"`{run[5:]}`", summary))
+    if any(len(set(t)) > 1 for t in tiers.values()):
+        lines.append("")
+        lines.append("The `main` tier's configurations alone:")
+        for run, summary in summaries.items():
+            main = [s for s, t in zip(summary, tiers[run], strict=True) if t == "main"]
+            if main:
+                lines.append("- " + headline(f"`{run[5:]}`", main))
     return "\n".join(lines)
 
 

@@ -229,3 +229,32 @@ def test_bench_headline_spreads_over_seeds() -> None:
     # per-seed means over the two configs: 55, 65, 75 -> std 10
     assert "Drop ΔT 65.0 ± 10.0 %" in text and "ΔA last -1.50 ± 1.00 points" in text
     assert "ΔA best -0.75 ± 0.50" in text and "Drop vs Freeze ΔT 32.5 ± 5.0 %" in text
+
+
+def test_bench_r50_ablation_and_main_tier_mean(tmp_path: Path) -> None:
+    """ResNet-50 runs every rule too; the ablation's mean covers every configuration, and
+    the `main` tier alone once another tier is in it."""
+    b: Any = _bench_module()
+    r50 = [c for c in b.PROTOCOL if c.tier == "r50"]
+    assert len(r50) == 2 and all(set(c.all_runs) == {"sgd", "freeze-" + b.DEFAULT_RULE,
+                                                   *b.ABLATION} for c in r50)  # fmt: skip
+    main = next(c for c in b.PROTOCOL if c.tier == "main")
+    for config, (t_sgd, t_none) in ((main, (10.0, 4.0)), (r50[0], (20.0, 12.0))):
+        for seed in (0, 1):
+            for run, cpu, acc in (("sgd", t_sgd, 90.0), ("drop-none", t_none, 89.0 - seed)):
+                result = {
+                    "lr": config.learning_rate, "lr_steps": list(config.lr_steps),
+                    "batch_size": config.batch_size, "epochs": config.epochs,
+                    "warmup": config.warmup, "seed": seed, "cpu_s": cpu, "time_s": cpu,
+                    "accuracy": acc, "best_accuracy": acc, "dropped_at": {"conv1": 6},
+                    "log": [],
+                }  # fmt: skip
+                path = b.run_path(tmp_path, config, seed, run)
+                path.parent.mkdir(parents=True, exist_ok=True)
+                path.write_text(json.dumps(result))
+    text = b.ablation_table(tmp_path, [main, r50[0]])
+    assert "| ResNet-50 | mnist | none | 0,1 | 12.0 ± 0.0 | 40.0 ± 0.0 |" in text
+    both, alone = [line for line in text.splitlines() if line.startswith("- `none`")]
+    assert "mean over 2 configurations: Drop ΔT 50.0 ± 0.0 %" in both  # (60 + 40) / 2
+    assert "ΔA last -1.50 ± 0.71 points" in both
+    assert "mean over 1 configurations: Drop ΔT 60.0 ± 0.0 %" in alone

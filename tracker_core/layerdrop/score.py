@@ -48,8 +48,8 @@ import torch
 Rule = Literal["thesis", "raw", "lead", "positive", "none"]
 RULES: tuple[Rule, ...] = ("thesis", "raw", "lead", "positive", "none")
 #: The rule ``timr fasttrain`` and the benchmark use unless told otherwise: picked by the
-#: benchmark (docs/results.md, "Fast training by layer dropping": largest mean ΔT with a
-#: mean accuracy loss within 1.5 points; one seed for most configurations).
+#: 3-seed benchmark (docs/results.md, "Fast training by layer dropping": the largest mean
+#: ΔT with a mean accuracy loss within ~1.5 points).
 DEFAULT_RULE: Rule = "positive"
 
 
