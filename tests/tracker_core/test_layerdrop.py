@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
 import pytest
 import torch
@@ -148,7 +150,18 @@ def test_rules_on_a_leading_negative_score() -> None:
     assert decide([0.6, 0.5, 0.2, 0.1], [9.0], "none").n_drop == 2
     with pytest.raises(ValueError, match="rule"):
         decide(scores, [], "median")  # type: ignore[arg-type]
-    assert set(RULES) == {"thesis", "raw", "lead", "positive", "none"}
+    assert set(RULES) == {"thesis", "raw", "lead", "positive", "settled", "none"}
+
+
+@pytest.mark.parametrize(
+    ("scores", "dropped"),
+    [([0.20, 0.60, 0.30, 0.25], []), ([0.6, 0.5, 0.2, 0.1], [0.9]), ([0.4, 0.3], [0.1])],
+)
+def test_settled_decides_as_positive(scores: list[float], dropped: list[float]) -> None:
+    """``settled`` differs from ``positive`` only in when it decides (in train)."""
+    s, p = decide(scores, dropped, "settled"), decide(scores, dropped, "positive")
+    assert (s.n_drop, s.n_candidates, s.median_dropped) == (p.n_drop, p.n_candidates, None)
+    assert s.rule == "settled" and s.dropped_scores == p.dropped_scores
 
 
 # ------------------------------------------------------------------ split and cache
@@ -337,6 +350,32 @@ def test_lr_steps_and_best_accuracy() -> None:
     assert None not in validated and r.best_accuracy == max(validated)  # type: ignore[type-var]
     assert r.log[-1].accuracy == r.accuracy
     assert r.to_json()["best_accuracy"] == r.best_accuracy
+
+
+def test_settled_waits_for_the_last_lr_step_and_is_positive_at_a_fixed_lr() -> None:
+    config = TrainConfig(epochs=8, warmup=1, rule="settled", lr_steps=(3, 5))
+    assert [config.lr_settled(k) for k in (5, 6)] == [False, True]
+    assert [k for k in range(1, 9) if config.decides(k)] == [6, 7, 8]
+    assert [k for k in range(1, 9) if dataclasses.replace(config, rule="positive").decides(k)] == [
+        2, 3, 4, 5, 6, 7, 8
+    ]  # fmt: skip
+    data = _random_split(96)
+    base = TrainConfig(epochs=6, warmup=1, batch_size=32, lr=0.02)
+    runs = {}
+    for rule, steps in (("settled", (3,)), ("settled", ()), ("positive", ())):
+        runs[rule, steps] = train(
+            build_model("vgg11", ModelSpec(num_classes=4), 0),
+            data,
+            dataclasses.replace(base, rule=rule, lr_steps=steps),  # type: ignore[arg-type]
+        )
+    stepped = runs["settled", (3,)]
+    assert [e.epoch for e in stepped.log if e.decision is not None][:1] == [4]
+    assert all(e.cut == 0 for e in stepped.log[:4])  # epochs 1-4 train everything
+    assert min(stepped.dropped_at.values(), default=4) >= 4
+    fixed, positive = runs["settled", ()], runs["positive", ()]
+    assert fixed.dropped_at == positive.dropped_at != {}  # the toy data drops something
+    assert [e.loss for e in fixed.log] == [e.loss for e in positive.log]
+    assert fixed.accuracy == positive.accuracy and fixed.rule == "settled"
 
 
 def test_tail_seconds_and_cache_bytes_are_logged(tmp_path: pytest.TempPathFactory) -> None:

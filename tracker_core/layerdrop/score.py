@@ -29,11 +29,19 @@ The median rule comes in variants (``rule``, :data:`RULES`):
   score means "the layer is still learning", yet the literal ``n*`` drops a leading
   negative layer whenever a positive one follows (ResNet's stem at P' = -1.8).
 - ``positive``: ``lead``'s candidates without any median test.
+- ``settled``: ``positive``, deciding only once the learning rate has reached its final
+  value (after the last ``lr_steps`` epoch; with a fixed lr it *is* ``positive``). The
+  thesis measures ``P_l`` under SGD "in order to maintain a fixed learning rate" (5.4):
+  eq. 5.2 calls a layer "not learning" when its gradients cancel across the epoch, which
+  at a large step also happens to a layer oscillating across a valley that a smaller
+  step would still descend. (The gate lives in :mod:`.train`, which knows the epoch;
+  :func:`decide` treats ``settled`` as ``positive``.)
 - ``none``: ablation, eq. 5.4 alone (drop whenever it finds candidates).
 
 That is two choices crossed: the candidates (eq. 5.4 literal: ``thesis``, ``raw``,
-``none``; the positive leading run: ``lead``, ``positive``) and the median test (on ``P'``:
-``thesis``; on ``P``: ``raw``, ``lead``; none: ``positive``, ``none``).
+``none``; the positive leading run: ``lead``, ``positive``, ``settled``) and the median
+test (on ``P'``: ``thesis``; on ``P``: ``raw``, ``lead``; none: ``positive``, ``settled``,
+``none``), plus ``settled``'s wait for the final learning rate.
 """
 
 from __future__ import annotations
@@ -45,11 +53,15 @@ from typing import Literal
 import numpy as np
 import torch
 
-Rule = Literal["thesis", "raw", "lead", "positive", "none"]
-RULES: tuple[Rule, ...] = ("thesis", "raw", "lead", "positive", "none")
+Rule = Literal["thesis", "raw", "lead", "positive", "settled", "none"]
+RULES: tuple[Rule, ...] = ("thesis", "raw", "lead", "positive", "settled", "none")
+#: Rules whose candidates are the leading run of positive ``P'`` (:func:`n_positive_lead`).
+LEADING_RUN: frozenset[Rule] = frozenset({"lead", "positive", "settled"})
+#: Rules without a median test.
+NO_MEDIAN_TEST: frozenset[Rule] = frozenset({"positive", "settled", "none"})
 #: The rule ``timr fasttrain`` and the benchmark use unless told otherwise: picked by the
 #: 3-seed benchmark (docs/results.md, "Fast training by layer dropping": the largest mean
-#: ΔT with a mean accuracy loss within ~1.5 points).
+#: ΔT with a mean accuracy loss within 1.5 points).
 DEFAULT_RULE: Rule = "positive"
 
 
@@ -143,10 +155,10 @@ def decide(
     if rule not in RULES:
         raise ValueError(f"rule must be one of {RULES}, got {rule!r}")
     std = standardise(scores)
-    n = n_positive_lead(std) if rule in ("lead", "positive") else n_candidates(std)
+    n = n_positive_lead(std) if rule in LEADING_RUN else n_candidates(std)
     values = std if rule in ("thesis", "none") else np.asarray(scores, dtype=np.float64)
     cand = [float(v) for v in values[:n]]
-    against = [] if rule in ("none", "positive") else list(dropped_scores)
+    against = [] if rule in NO_MEDIAN_TEST else list(dropped_scores)
     m_c = float(np.median(cand)) if cand else None
     m_d = float(np.median(against)) if against else None
     n_drop = n if median_rule(cand, against) else 0

@@ -21,8 +21,9 @@ Choices where Algorithm 2 is open:
 - ``epochs`` counts the warm-up too (thesis 6.4.2: "the total number of epochs (including
   the model warm-up) is set to 60"). Decisions are taken at the end of every epoch after
   the warm-up except the last one and except an epoch that built a cache (lines 11-16 do
-  not update the scores). ``dropped_at[unit] = k`` means: decided at the end of epoch
-  ``k`` (1-based), absent from training from epoch ``k + 1``.
+  not update the scores); rule ``settled`` also skips the epochs before the last lr step
+  (:meth:`TrainConfig.lr_settled`). ``dropped_at[unit] = k`` means: decided at the end of
+  epoch ``k`` (1-based), absent from training from epoch ``k + 1``.
 - Scores are computed from the raw mini-batch gradients (before momentum / weight decay)
   of the head's conv units over the whole epoch.
 - The tail runs in eval mode (batch norm on running statistics) both when caching and when
@@ -97,6 +98,18 @@ class TrainConfig:
     def lr_at(self, epoch: int) -> float:
         """The learning rate of (1-based) ``epoch``."""
         return self.lr * self.lr_gamma ** sum(1 for s in self.lr_steps if epoch > s)
+
+    def lr_settled(self, epoch: int) -> bool:
+        """Whether (1-based) ``epoch`` trains at the final learning rate (after every step)."""
+        return epoch > max(self.lr_steps, default=0)
+
+    def decides(self, epoch: int) -> bool:
+        """Whether the end of ``epoch`` may take a rule's decision (so its gradient
+        statistics are needed): not for sgd, in the warm-up, or for ``settled`` before the
+        last lr step. (A replayed schedule collects them too, as ``drop`` would.)"""
+        if self.strategy == "sgd" or epoch <= self.warmup:
+            return False
+        return self.rule != "settled" or self.lr_settled(epoch)
 
 
 @dataclass(frozen=True, slots=True)
@@ -274,8 +287,7 @@ class _Run:
         config = self.config
         self.model.train()
         set_tail_trainable(split)
-        deciding = config.strategy != "sgd" and epoch > config.warmup
-        stats = GradientStats(scored_layers(split)) if deciding else None
+        stats = GradientStats(scored_layers(split)) if config.decides(epoch) else None
         cost = _train_epoch(
             self.model,
             split,
@@ -293,7 +305,8 @@ class _Run:
         self, epoch: int, stats: GradientStats | None, built_cache: bool
     ) -> DropDecision | None:
         """Replay the given schedule, or let the rule decide (not after sgd's, a warm-up
-        epoch or one that built a cache: lines 11-16 do not update the scores)."""
+        epoch, ``settled``'s epochs before the last lr step, or one that built a cache:
+        lines 11-16 do not update the scores)."""
         if self.config.schedule is not None:
             self._replay(epoch)
             return None
