@@ -209,8 +209,9 @@ Direction = Literal["forward", "backward"]
 XYWH = tuple[float, float, float, float]
 #: How many of the video's other user keyframes a TIMR run learns from when it starts (the
 #: nearest ones to its start frame; 0: off). Bounded so a pass starts quickly: each costs a
-#: frame's features and samples, and the learning is one update of conv4-fc9 for all.
-LEARN_KEYFRAMES = 0
+#: frame's features and samples, and the learning is one update of conv4-fc9 for all. On:
+#: fewer corrections in bench/annotation_effort.py (segments, seed 0; docs/results.md).
+LEARN_KEYFRAMES = 4
 MAX_LEARN_KEYFRAMES = 16
 
 
