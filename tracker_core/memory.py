@@ -54,7 +54,8 @@ class SampleSet:
 
 
 class Memory:
-    """The frames of the last ``max_frames`` frames of the sequence."""
+    """The frames of the last ``max_frames`` frames of the sequence (in tracking order:
+    a backward pass's indices go down)."""
 
     def __init__(self, max_frames: int) -> None:
         self.max_frames = max_frames
@@ -67,7 +68,7 @@ class Memory:
         """Add a frame; return the frame that fell out of the window, if any."""
         self._frames.append(samples)
         dropped = None
-        while self._frames and samples.index - self._frames[0].index >= self.max_frames:
+        while self._frames and abs(samples.index - self._frames[0].index) >= self.max_frames:
             dropped = self._frames.popleft()
         return dropped
 
