@@ -245,23 +245,9 @@ class TIMRTracker:
         self._trainer.reset_heads(self._torch_rng)
         target = clip_cxcywh(box.to_array(), w, h)[0]
         ff = _FrameFeatures(img, target, [])
-        rng = self._rng
         t0 = time.perf_counter()
-        t_samples, t_labels = sampling.transform_batch(
-            rng, target, p.init_transform_pool, p.mode, p.sigma
-        )
-        pos = sampling.positive_samples(rng, target, p.init_positives, p.positive_iou)
-        neg = sampling.negative_samples(rng, target, p.init_negatives, p.init_negative_iou)
-        # One region for everything: the reference box's scale, covering all samples.
-        self._features(ff, np.vstack([target[None], t_samples, pos, neg]))
-        region = ff.regions[0][0]
-        neg = neg[region.covers(neg, tolerance=0.5, cell_stride=p.cell_stride)]
-        data = SampleSet(
-            transform_features=self._features(ff, t_samples),
-            transform_labels=torch.from_numpy(t_labels),
-            positives=self._features(ff, pos),
-            negatives=self._features(ff, neg),
-            frames=1,
+        data = self._given_box_samples(
+            ff, target, p.init_transform_pool, p.init_positives, p.init_negatives
         )
         t_mem = time.perf_counter() - t0 - ff.seconds
         counts = (len(data.transform_features), len(data.positives), len(data.negatives))
@@ -322,7 +308,6 @@ class TIMRTracker:
         if self._pending is not None:
             self._apply_pending(self._frame_index)
         w, h = self._frame_size
-        rng = self._rng
         for frame, box in keyframes:
             img = as_rgb(frame)
             if img.shape[1] != w or img.shape[0] != h:
@@ -331,25 +316,20 @@ class TIMRTracker:
                     f"frame's {w}x{h}"
                 )
             target = clip_cxcywh(box.to_array(), w, h)[0]
-            ff = _FrameFeatures(img, target, [])
-            t_samples, t_labels = sampling.transform_batch(
-                rng, target, p.transform_batch, p.mode, p.sigma
+            data = self._given_box_samples(
+                _FrameFeatures(img, target, []),
+                target,
+                p.transform_batch,
+                p.init_memory_positives,
+                p.init_memory_negatives,
             )
-            pos = sampling.positive_samples(rng, target, p.init_memory_positives, p.positive_iou)
-            neg = sampling.negative_samples(
-                rng, target, p.init_memory_negatives, p.init_negative_iou
-            )
-            # one region, as on the first frame: the box's scale, covering all samples
-            self._features(ff, np.vstack([target[None], t_samples, pos, neg]))
-            region = ff.regions[0][0]
-            neg = neg[region.covers(neg, tolerance=0.5, cell_stride=p.cell_stride)]
             self._memories.long.push(
                 FrameSamples(
                     index=self._frame_index,
-                    transform_features=self._features(ff, t_samples).half(),
-                    transform_labels=torch.from_numpy(t_labels),
-                    positives=self._features(ff, pos).half(),
-                    negatives=self._features(ff, neg).half(),
+                    transform_features=data.transform_features.half(),
+                    transform_labels=data.transform_labels,
+                    positives=data.positives.half(),
+                    negatives=data.negatives.half(),
                 )
             )
         frames = self._memories.long.frames()
@@ -360,6 +340,28 @@ class TIMRTracker:
         )
         self._publish()
         return dataclasses.replace(trace, seconds=time.perf_counter() - t0)
+
+    def _given_box_samples(
+        self, ff: _FrameFeatures, target: np.ndarray, n_transform: int, n_pos: int, n_neg: int
+    ) -> SampleSet:
+        """First-frame samples around a box the user gave: transformation samples, MDNet
+        positives and negatives (IoU <= ``init_negative_iou``), all read from one region at
+        the box's scale (negatives it does not cover are left out)."""
+        p = self.params
+        rng = self._rng
+        t_samples, t_labels = sampling.transform_batch(rng, target, n_transform, p.mode, p.sigma)
+        pos = sampling.positive_samples(rng, target, n_pos, p.positive_iou)
+        neg = sampling.negative_samples(rng, target, n_neg, p.init_negative_iou)
+        self._features(ff, np.vstack([target[None], t_samples, pos, neg]))
+        region = ff.regions[0][0]
+        neg = neg[region.covers(neg, tolerance=0.5, cell_stride=p.cell_stride)]
+        return SampleSet(
+            transform_features=self._features(ff, t_samples),
+            transform_labels=torch.from_numpy(t_labels),
+            positives=self._features(ff, pos),
+            negatives=self._features(ff, neg),
+            frames=1,
+        )
 
     def track(self, frame: np.ndarray, index: int | None = None) -> FrameTrace:
         """One frame of Algorithm 1 (lines 5-22)."""
