@@ -162,24 +162,14 @@ def correct(services: Services, run_id: str, frame: int, box: Sequence[float]) -
     options = services.store.get_run_options(run.id)
     tracker = None if options is None else options.tracker
     learn = LEARN_KEYFRAMES if options is None else options.learn_keyframes
+    direction: Direction
     if options is not None and options.direction == "backward":
+        direction = "backward"
         end = run.start_frame - run.frames_total  # one before its last frame
         total = frame - end if frame > end else frame + 1
-        return queue_run(
-            services,
-            video,
-            frame,
-            checked,
-            run.mode,
-            run.seed,
-            weights,
-            total,
-            run.id,
-            tracker,
-            "backward",
-            learn,
-        )
-    end = run.end_frame if frame < run.end_frame else video.frames
+    else:
+        direction = "forward"
+        total = (run.end_frame if frame < run.end_frame else video.frames) - frame
     return queue_run(
         services,
         video,
@@ -188,9 +178,9 @@ def correct(services: Services, run_id: str, frame: int, box: Sequence[float]) -
         run.mode,
         run.seed,
         weights,
-        end - frame,
+        total,
         run.id,
         tracker,
-        "forward",
+        direction,
         learn,
     )
