@@ -31,7 +31,7 @@ from typing import Literal
 import cv2
 import numpy as np
 
-from app.db import Direction, RunOptions, RunRecord, Store, VideoRecord
+from app.db import XYWH, Direction, RunOptions, RunRecord, Store, VideoRecord
 from app.events import EventHub, frame_events, terminal_event
 from app.media import open_sequence
 from app.recording.recorder import FrameTap
@@ -190,9 +190,7 @@ class RunManager:
                 return "failed", f"weights {run.weights!r} are no longer in the weights folder"
         sequence = open_sequence(self._data, video)
         try:
-            stepper, header = _make_stepper(options, run, weights, self._settings, video)
-            if isinstance(stepper, _TimrStepper):
-                stepper.keyframes = [(f, Box.from_xywh(*b), sequence) for f, b in options.keyframes]
+            stepper, header = _make_stepper(options, run, weights, self._settings, video, sequence)
             trace = self._data.trace_path(run.id)
             boxes: list[tuple[float, float, float, float]] = []
             start, box = run.start_frame, Box.from_xywh(*run.box)
@@ -337,16 +335,21 @@ class _TimrStepper:
     """TIMR: initialised on the start frame, then (``keyframes``: the run's options) learning
     from the user's other keyframes; that learning's time counts in the first frame's."""
 
-    def __init__(self, tracker: TIMRTracker) -> None:
+    def __init__(
+        self, tracker: TIMRTracker, sequence: Sequence, keyframes: tuple[tuple[int, XYWH], ...]
+    ) -> None:
         self.tracker = tracker
-        self.keyframes: list[tuple[int, Box, Sequence]] = []
+        self._sequence = sequence
+        self._keyframes = [(f, Box.from_xywh(*b)) for f, b in keyframes]
 
     def init(self, frame: np.ndarray, box: Box, index: int) -> FrameTrace:
         first = self.tracker.initialize(frame, box, index)
-        if not self.keyframes:
+        if not self._keyframes:
             return first
         t0 = time.perf_counter()
-        learnt = self.tracker.learn_keyframes([(seq.frame(f), b) for f, b, seq in self.keyframes])
+        learnt = self.tracker.learn_keyframes(
+            [(self._sequence.frame(f), b) for f, b in self._keyframes]
+        )
         seconds = time.perf_counter() - t0
         assert learnt is not None
         timings = dataclasses.replace(
@@ -404,6 +407,7 @@ def _make_stepper(
     weights: Path | str | None,
     settings: Settings,
     video: VideoRecord,
+    sequence: Sequence,
 ) -> tuple[_TimrStepper | _PeerStepper, TraceHeader]:
     source = f"video:{video.id}"
     if options.direction == "backward":
@@ -415,7 +419,7 @@ def _make_stepper(
         if options.keyframes:  # what it learns from besides its start, nearest first
             keys = [{"frame": f, "box": list(b)} for f, b in options.keyframes]
             header = dataclasses.replace(header, model={**header.model, "keyframes": keys})
-        return _TimrStepper(setup.tracker), header
+        return _TimrStepper(setup.tracker, sequence, options.keyframes), header
     peer = make_peer(options.tracker, seed=run.seed)
     header = TraceHeader(
         mode=options.tracker,
