@@ -37,6 +37,12 @@ class TrackerParams:
     candidate_scale: float = 1.05  # py-MDNet: scale factor 1.05
     candidate_trans_growth: float = 1.1  # py-MDNet: widen the search while failing ...
     candidate_trans_limit: float = 1.5  # ... up to 1.5
+    # ours (issue 12 round 5): this share of the re-detection candidates is drawn at the
+    # target's typical size (the median width and height of the boxes accepted since the
+    # first frame, which counts) instead of the last box's. A box that collapsed onto a part
+    # of the target (data/train Jogging.2: 5x15 for a 33x120 runner) or grew onto a
+    # passer-by fails with a size no candidate can leave: +-5 % per frame. 0: py-MDNet.
+    candidate_size_anchor: float = 0.0
     # --- candidate proposals before refining (ours, issue 12; 0 = the thesis: refine from
     # the last box; 4 held-out data/train sequences, full length, random-head lite0
     # network, seed 0: AUC 0.501 without, 0.560 with 64, see docs/results.md). The
@@ -143,6 +149,8 @@ class TrackerParams:
             raise ValueError("confidence_threshold must be in (0, 1)")
         if self.proposals < 0 or (self.proposals and not 1 <= self.proposal_top <= self.proposals):
             raise ValueError("proposals must be >= 0 and 1 <= proposal_top <= proposals")
+        if not 0.0 <= self.candidate_size_anchor <= 1.0:
+            raise ValueError("candidate_size_anchor must be in [0, 1]")
         if self.frame_hard_negatives < 0:
             raise ValueError("frame_hard_negatives must be >= 0")
         if self.frame_negative_pool < self.frame_negatives:

@@ -38,6 +38,7 @@ import copy
 import dataclasses
 import threading
 import time
+from collections import deque
 from collections.abc import Callable
 from dataclasses import dataclass
 
@@ -134,6 +135,8 @@ class TIMRTracker:
         self._frame_index = -1
         self._trans = self.params.candidate_trans
         self._failure_streak = 0  # consecutive failed frames
+        # (w, h) of the boxes accepted since the first frame: the target's typical size
+        self._sizes: deque[np.ndarray] = deque(maxlen=self.params.long_memory_frames)
         self._memories = Memories(
             self.params.short_memory_frames,
             self.params.long_memory_frames,
@@ -270,6 +273,8 @@ class TIMRTracker:
         self._memories.push(keep)
         self._box = target
         self._failure_streak = 0
+        self._sizes.clear()  # a given box sets the size (the app's corrections re-initialise)
+        self._sizes.append(target[2:].copy())
         self._frame_index = index
         _, conf = self._score(self._features(ff, target))
         total = time.perf_counter() - t_start
@@ -426,6 +431,7 @@ class TIMRTracker:
         failed = conf <= p.confidence_threshold
         if not failed:
             self._failure_streak = 0
+            self._sizes.append(box[2:].copy())
         # Lines 20-22: updates.
         reason: UpdateReason | None = None
         if failed:
@@ -577,12 +583,20 @@ class TIMRTracker:
         )
 
     def _redetect(self, ff: _FrameFeatures, around: np.ndarray) -> RedetectionTrace:
-        """Line 17: score Gaussian candidates around the last estimate, widening if lost."""
+        """Line 17: score Gaussian candidates around the last estimate, widening if lost;
+        ``candidate_size_anchor`` of them at the target's typical size."""
         p = self.params
         w, h = self._frame_size
+        n_anchor = round(p.candidate_size_anchor * p.n_candidates)
         cand = sampling.gaussian_samples(
-            self._rng, around, p.n_candidates, self._trans, p.candidate_scale
+            self._rng, around, p.n_candidates - n_anchor, self._trans, p.candidate_scale
         )
+        if n_anchor:
+            typical = np.concatenate([around[:2], np.median(np.array(self._sizes), axis=0)])
+            anchored = sampling.gaussian_samples(
+                self._rng, typical, n_anchor, self._trans, p.candidate_scale
+            )
+            cand = np.vstack([cand, anchored])
         cand = clip_cxcywh(cand, w, h)
         _, scores = self._score(self._features(ff, cand))
         trace = RedetectionTrace(

@@ -348,3 +348,26 @@ def test_hard_frame_negatives_are_the_most_target_like_of_their_pool(initialised
     assert sorted(map(tuple, ordered)) == sorted(map(tuple, boxes))  # a reordering, no loss
     with pytest.raises(ValueError, match="frame_hard_negatives"):
         TrackerParams(frame_hard_negatives=-1)
+
+
+def test_size_anchored_redetection_searches_at_the_typical_size(easy):
+    """A box that collapsed onto a part of the target is searched for at the size the
+    tracker accepted so far (the median), around the collapsed box's centre."""
+    frames = easy.frames
+    params = dataclasses.replace(FAST, update_lag=0, init_iterations=3, candidate_size_anchor=0.25)
+    tracker = create_tracker("mt", None, 0, params).tracker
+    first = Box.from_xywh(*easy.groundtruth[0])
+    tracker.initialize(frames[0], first)
+    tracker._box = np.array([*tracker._box[:2], 8.0, 10.0])  # collapsed
+    noise = np.random.default_rng(0).integers(0, 256, frames[1].shape, dtype=np.uint8)
+    ft = tracker.track(noise)
+    assert ft.failed and ft.redetection is not None
+    cand = ft.redetection.candidates
+    assert cand.shape == (256, 4)
+    typical = first.to_array()[2:]
+    assert np.allclose(np.median(cand[192:, 2:], axis=0), typical, rtol=0.05)
+    assert np.allclose(np.median(cand[:192, 2:], axis=0), [8.0, 10.0], rtol=0.05)
+    centres = np.median(cand[192:, :2], axis=0)
+    assert np.allclose(centres, ft.start_box[:2], atol=0.1 * typical.mean())
+    with pytest.raises(ValueError, match="candidate_size_anchor"):
+        TrackerParams(candidate_size_anchor=1.5)
