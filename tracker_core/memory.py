@@ -64,12 +64,13 @@ class Memory:
     def __len__(self) -> int:
         return len(self._frames)
 
-    def push(self, samples: FrameSamples) -> FrameSamples | None:
-        """Add a frame; return the frame that fell out of the window, if any."""
+    def push(self, samples: FrameSamples) -> list[FrameSamples]:
+        """Add a frame; return the frames that fell out of the window, oldest first (several
+        after a gap: failed frames store no samples)."""
         self._frames.append(samples)
-        dropped = None
+        dropped = []
         while self._frames and abs(samples.index - self._frames[0].index) >= self.max_frames:
-            dropped = self._frames.popleft()
+            dropped.append(self._frames.popleft())
         return dropped
 
     def replace_frame(self, index: int, samples: FrameSamples) -> None:
@@ -128,5 +129,5 @@ class Memories:
     def push(self, samples: FrameSamples) -> None:
         aged = self.short.push(samples)
         self.long.push(samples)
-        if aged is not None:  # left the short window: thin it out in the long memory
-            self.long.replace_frame(aged.index, aged.subsample(self._rng, self._long_keep))
+        for frame in aged:  # left the short window: thin it out in the long memory
+            self.long.replace_frame(frame.index, frame.subsample(self._rng, self._long_keep))
