@@ -63,6 +63,17 @@ class TrackerParams:
     init_positives: int = 200  # ours (py-MDNet: 500); IoU >= 0.7
     init_negatives: int = 1000  # ours (py-MDNet: 5000); IoU <= 0.5 at the first frame
     init_negative_iou: float = 0.5  # SPEC: 0.5 at the first frame
+    # ours (issue 12 round 5; py-MDNet draws half its first-frame negatives over the whole
+    # image): this many more first-frame negatives, uniform within +-``init_wide_negative_trans``
+    # box sizes, read from a second, wider region (``init_wide_region_px`` a side: first
+    # frames only, where one larger trunk pass costs little). The near
+    # ones reach +-1 box size only, so a similar object further off (the other runner of
+    # Jogging, a passer-by) is first seen as a negative when it is already beside the
+    # target. Shuffled in with the near ones (the memories keep a share of each). Given
+    # boxes of later frames (learn_keyframes) draw the same share.
+    init_wide_negatives: int = 0
+    init_wide_negative_trans: float = 3.0
+    init_wide_region_px: int = 640
     # --- per-frame samples stored in the memories (3.5.5)
     frame_negatives: int = 15  # 15 negatives per frame
     frame_transform_samples: int = 27  # ours: one grid sample per composite label
@@ -151,6 +162,8 @@ class TrackerParams:
             raise ValueError("proposals must be >= 0 and 1 <= proposal_top <= proposals")
         if not 0.0 <= self.candidate_size_anchor <= 1.0:
             raise ValueError("candidate_size_anchor must be in [0, 1]")
+        if self.init_wide_negatives < 0:
+            raise ValueError("init_wide_negatives must be >= 0")
         if self.frame_hard_negatives < 0:
             raise ValueError("frame_hard_negatives must be >= 0")
         if self.frame_negative_pool < self.frame_negatives:

@@ -176,14 +176,22 @@ class TIMRTracker:
         for region, fmaps in reversed(ff.regions):
             if region.covers(boxes, tolerance=0.5, cell_stride=stride).all():
                 return fmaps.sample(region.cell_grid(boxes, stride))
+        region, fmaps = self._new_region(ff, boxes, self.params.max_region_px)
+        return fmaps.sample(region.cell_grid(boxes, stride))
+
+    def _new_region(
+        self, ff: _FrameFeatures, boxes: np.ndarray, max_px: int
+    ) -> tuple[SearchRegion, FeatureMaps]:
+        """The trunk's maps of a new region of the frame covering ``boxes`` (up to ``max_px``
+        input pixels a side), kept in ``ff``."""
         p = self.params
         backbone = self.net.backbone
         region = region_around(
             ff.reference,
             boxes,
             p.search_margin_cells,
-            p.max_region_px,
-            stride,
+            max_px,
+            p.cell_stride,
             backbone.geometry,
             p.region_scale,
         )
@@ -191,7 +199,7 @@ class TIMRTracker:
         fmaps = backbone.dense_maps(region.render(ff.frame))
         ff.seconds += time.perf_counter() - t0
         ff.regions.append((region, fmaps))
-        return fmaps.sample(region.cell_grid(boxes, stride))
+        return region, fmaps
 
     def _covered(self, ff: _FrameFeatures, boxes: np.ndarray) -> np.ndarray:
         """Which boxes the frame's first region covers (samples are drawn inside it)."""
@@ -351,7 +359,8 @@ class TIMRTracker:
     ) -> SampleSet:
         """First-frame samples around a box the user gave: transformation samples, MDNet
         positives and negatives (IoU <= ``init_negative_iou``), all read from one region at
-        the box's scale (negatives it does not cover are left out)."""
+        the box's scale (negatives it does not cover are left out), and the share of
+        ``init_wide_negatives`` from a second, wider region."""
         p = self.params
         rng = self._rng
         t_samples, t_labels = sampling.transform_batch(rng, target, n_transform, p.mode, p.sigma)
@@ -360,13 +369,25 @@ class TIMRTracker:
         self._features(ff, np.vstack([target[None], t_samples, pos, neg]))
         region = ff.regions[0][0]
         neg = neg[region.covers(neg, tolerance=0.5, cell_stride=p.cell_stride)]
-        return SampleSet(
+        samples = SampleSet(
             transform_features=self._features(ff, t_samples),
             transform_labels=torch.from_numpy(t_labels),
             positives=self._features(ff, pos),
             negatives=self._features(ff, neg),
             frames=1,
         )
+        n_wide = round(p.init_wide_negatives * n_neg / p.init_negatives)
+        if not n_wide:
+            return samples
+        wide = sampling.negative_samples(
+            rng, target, n_wide, p.init_negative_iou, trans=p.init_wide_negative_trans
+        )
+        region, fmaps = self._new_region(ff, wide, p.init_wide_region_px)
+        wide = wide[region.covers(wide, tolerance=0.5, cell_stride=p.cell_stride)]
+        wide_feats = fmaps.sample(region.cell_grid(wide, p.cell_stride))
+        negatives = torch.cat([samples.negatives, wide_feats])
+        order = torch.from_numpy(rng.permutation(len(negatives)))
+        return dataclasses.replace(samples, negatives=negatives[order])
 
     def track(self, frame: np.ndarray, index: int | None = None) -> FrameTrace:
         """One frame of Algorithm 1 (lines 5-22)."""

@@ -371,3 +371,26 @@ def test_size_anchored_redetection_searches_at_the_typical_size(easy):
     assert np.allclose(centres, ft.start_box[:2], atol=0.1 * typical.mean())
     with pytest.raises(ValueError, match="candidate_size_anchor"):
         TrackerParams(candidate_size_anchor=1.5)
+
+
+def test_wide_first_frame_negatives_come_from_a_wider_region(easy):
+    """``init_wide_negatives`` adds first-frame negatives beyond the near ones' +-1 box
+    size, read from a second region; without it the first frame reads one region."""
+    from tracker_core.tracker import _FrameFeatures
+
+    frame = easy.frames[0]
+    target = Box.from_xywh(*easy.groundtruth[0]).to_array()
+    counts = {}
+    for wide in (0, 400):
+        params = dataclasses.replace(FAST, init_iterations=3, init_wide_negatives=wide)
+        tracker = create_tracker("mt", None, 0, params).tracker
+        ff = _FrameFeatures(frame, target, [])
+        data = tracker._given_box_samples(ff, target, 27, 50, params.init_negatives)
+        counts[wide] = (len(ff.regions), len(data.negatives))
+        widths = [region.width * region.frame_per_px_x for region, _ in ff.regions]
+        assert widths == sorted(widths)  # the second region spans more of the frame
+    (regions0, near), (regions1, total) = counts[0], counts[400]
+    assert regions0 == 1 and regions1 == 2 and widths[1] > 1.5 * widths[0]
+    assert near <= 300 and total - near >= 200  # most of the wide ones are covered
+    with pytest.raises(ValueError, match="init_wide_negatives"):
+        TrackerParams(init_wide_negatives=-1)
