@@ -570,7 +570,8 @@ def plot(out: Path, config: Config, rule: str) -> Path | None:
     fig, axes = plt.subplots(1, 4, figsize=(17, 3.8))
     colours = {"sgd": "tab:red", f"freeze-{rule}": "tab:blue", f"drop-{rule}": "tab:green",
                "drop-thesis": "tab:orange", "drop-raw": "tab:purple", "drop-none": "k",
-               "drop-lead": "tab:olive", "drop-settled": "tab:cyan"}  # fmt: skip
+               "drop-lead": "tab:olive", "drop-settled": "tab:cyan",
+               "drop-steady": "tab:pink", "drop-confirmed": "tab:brown"}  # fmt: skip
     for run, res in runs.items():
         colour = colours.get(run, "tab:gray")
         log = res["log"]

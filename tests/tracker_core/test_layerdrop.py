@@ -13,12 +13,15 @@ from tracker_core.layerdrop.cache import ImageSource, build_cache
 from tracker_core.layerdrop.data import ImageData, make_split, permutation_test_mask
 from tracker_core.layerdrop.models import MODELS, ModelSpec, build_model
 from tracker_core.layerdrop.score import (
+    CONFIRM_EPOCHS,
     RULES,
     GradientStats,
+    confirmations,
     decide,
     layer_score,
     median_rule,
     n_candidates,
+    n_confirmed,
     n_positive_lead,
     standardise,
 )
@@ -150,7 +153,9 @@ def test_rules_on_a_leading_negative_score() -> None:
     assert decide([0.6, 0.5, 0.2, 0.1], [9.0], "none").n_drop == 2
     with pytest.raises(ValueError, match="rule"):
         decide(scores, [], "median")  # type: ignore[arg-type]
-    assert set(RULES) == {"thesis", "raw", "lead", "positive", "settled", "none"}
+    assert set(RULES) == {
+        "thesis", "raw", "lead", "positive", "settled", "steady", "confirmed", "none"
+    }  # fmt: skip
 
 
 @pytest.mark.parametrize(
@@ -162,6 +167,45 @@ def test_settled_decides_as_positive(scores: list[float], dropped: list[float]) 
     s, p = decide(scores, dropped, "settled"), decide(scores, dropped, "positive")
     assert (s.n_drop, s.n_candidates, s.median_dropped) == (p.n_drop, p.n_candidates, None)
     assert s.rule == "settled" and s.dropped_scores == p.dropped_scores
+
+
+def test_confirmations_per_rule() -> None:
+    """``steady`` confirms before the final lr only, ``confirmed`` always, the rest never."""
+    assert CONFIRM_EPOCHS == 2
+    assert [confirmations("steady", settled) for settled in (False, True)] == [2, 1]
+    assert [confirmations("confirmed", settled) for settled in (False, True)] == [2, 2]
+    for rule in ("thesis", "raw", "lead", "positive", "settled", "none"):
+        assert [confirmations(rule, settled) for settled in (False, True)] == [1, 1]
+
+
+@pytest.mark.parametrize(
+    ("n_now", "earlier", "need", "expected"),
+    [
+        (3, [], 1, 3),  # no confirmation needed
+        (3, [], 2, 0),  # the first scored epoch cannot confirm anything
+        (3, [1], 2, 1),  # only conv1 led the positive run in the epoch before
+        (3, [5], 2, 3),
+        (0, [5], 2, 0),  # not a candidate now
+        (4, [0, 5], 2, 4),  # only the last earlier epoch counts for need 2
+        (4, [2, 5], 3, 2),
+        (4, [5], 3, 0),  # too few epochs for need 3
+    ],
+)
+def test_n_confirmed(n_now: int, earlier: list[int], need: int, expected: int) -> None:
+    assert n_confirmed(n_now, earlier, need) == expected
+
+
+def test_decide_with_confirmation_keeps_the_candidates_and_drops_what_held() -> None:
+    scores = [0.6, 0.5, 0.2, 0.1]  # standardised: +, +, -, -: two candidates
+    p = decide(scores, [], "positive")
+    first = decide(scores, [], "steady", [], 2)
+    assert (p.n_candidates, p.n_drop) == (2, 2)
+    assert (first.n_candidates, first.n_drop) == (2, 0)  # not confirmed yet
+    assert decide(scores, [], "steady", [1], 2).n_drop == 1
+    assert decide(scores, [], "confirmed", [3], 2).n_drop == 2
+    at_final_lr = decide(scores, [], "steady", [], confirmations("steady", True))
+    assert at_final_lr == dataclasses.replace(p, rule="steady")
+    assert decide(scores, [0.99], "steady", [2], 2).median_dropped is None  # no median test
 
 
 # ------------------------------------------------------------------ split and cache
@@ -376,6 +420,49 @@ def test_settled_waits_for_the_last_lr_step_and_is_positive_at_a_fixed_lr() -> N
     assert fixed.dropped_at == positive.dropped_at != {}  # the toy data drops something
     assert [e.loss for e in fixed.log] == [e.loss for e in positive.log]
     assert fixed.accuracy == positive.accuracy and fixed.rule == "settled"
+
+
+def _replayed_streaks(result: object, need_before: int, need_after: int, last_step: int) -> None:
+    """Every decision drops exactly the candidates that held over the consecutive scored
+    epochs with the same cut and lr (re-derived from the log, not from the run's state)."""
+    streak: list[int] = []
+    key: tuple[int, float] | None = None
+    for e in result.log:  # type: ignore[attr-defined]
+        if e.decision is None:
+            continue
+        if (e.cut, e.lr) != key:
+            streak, key = [], (e.cut, e.lr)
+        need = need_before if e.epoch <= last_step else need_after
+        n = e.decision.n_candidates
+        want = (
+            n if need == 1 else (min(n, *streak[-(need - 1) :]) if len(streak) >= need - 1 else 0)
+        )
+        assert e.decision.n_drop == want, (e.epoch, streak, n)
+        streak.append(n)
+
+
+def test_steady_confirms_before_the_last_lr_step_and_is_positive_at_a_fixed_lr() -> None:
+    data = _random_split(96)
+    base = TrainConfig(epochs=8, warmup=1, batch_size=32, lr=0.02)
+    runs = {}
+    for rule, steps in (("steady", (3,)), ("steady", ()), ("positive", ()), ("confirmed", ())):
+        runs[rule, steps] = train(
+            build_model("vgg11", ModelSpec(num_classes=4), 0),
+            data,
+            dataclasses.replace(base, rule=rule, lr_steps=steps),  # type: ignore[arg-type]
+        )
+    stepped, confirmed = runs["steady", (3,)], runs["confirmed", ()]
+    for run in (stepped, confirmed):
+        first = next(e.decision for e in run.log if e.decision is not None)
+        assert first.n_candidates > 0 == first.n_drop  # the toy data has candidates at once
+        assert run.dropped_at != {}
+    _replayed_streaks(stepped, 2, 1, last_step=3)
+    _replayed_streaks(confirmed, 2, 2, last_step=8)
+    fixed, positive = runs["steady", ()], runs["positive", ()]
+    assert fixed.dropped_at == positive.dropped_at != {}
+    assert [e.loss for e in fixed.log] == [e.loss for e in positive.log]
+    assert fixed.accuracy == positive.accuracy and fixed.rule == "steady"
+    assert confirmed.dropped_at != positive.dropped_at  # the confirmation changes something
 
 
 def test_tail_seconds_and_cache_bytes_are_logged(tmp_path: pytest.TempPathFactory) -> None:

@@ -1,7 +1,7 @@
 """``timr fasttrain``: train one model with one strategy and write the result as JSON.
 
     timr fasttrain --model vgg11|vgg16|resnet18|resnet50|timr --data mnist|animal|patches
-                   --strategy sgd|freeze|drop [--rule thesis|raw|lead|positive|settled|none]
+                   --strategy sgd|freeze|drop [--rule RULE]
                    [--epochs E --warmup W] [--lr LR] [--lr-steps E1,E2 --lr-gamma G]
                    [--batch-size B] [--seed S] [--threads N] [--width W] [--eval-every N]
                    [--max-train N] [--max-test N] [--data-root DIR] [--cache-dir DIR]

@@ -36,12 +36,28 @@ The median rule comes in variants (``rule``, :data:`RULES`):
   at a large step also happens to a layer oscillating across a valley that a smaller
   step would still descend. (The gate lives in :mod:`.train`, which knows the epoch;
   :func:`decide` treats ``settled`` as ``positive``.)
+- ``steady``: between ``positive`` and ``settled``. Before the last lr step a unit is
+  dropped only once it has led the positive run (eq. 5.4's "not learning" side) at the end
+  of :data:`CONFIRM_EPOCHS` consecutive scored epochs at the same learning rate and with the
+  same head; after the last step (and so always, at a fixed lr) it decides as ``positive``.
+  ``settled`` waits for the step on every unit, ``positive`` on none; ``steady`` waits only
+  for the units whose cancellation test does not hold twice in a row. The reasons: the
+  median test exists "to avoid dropping them too early" (5.3.2) and we have no median
+  test; eq. 5.2 over one epoch is a statistic of M = 8 iterations in the benchmark, and
+  the measured ``P'`` of one unit with the same head changes sign from one epoch to
+  the next (VGG-16 conv1 on Animal-MNIST, seed 0: -0.4 at epoch 11, +2.5 at 12); and
+  before the last step a cancelling gradient can be an oscillation at the large step
+  rather than a layer that has stopped learning (5.4's "fixed learning rate").
+- ``confirmed``: ``steady``'s confirmation at every epoch, the lr fixed or not (ablation:
+  does the wait help because of the lr step, or because one epoch's score is noisy?).
 - ``none``: ablation, eq. 5.4 alone (drop whenever it finds candidates).
 
 That is two choices crossed: the candidates (eq. 5.4 literal: ``thesis``, ``raw``,
-``none``; the positive leading run: ``lead``, ``positive``, ``settled``) and the median
-test (on ``P'``: ``thesis``; on ``P``: ``raw``, ``lead``; none: ``positive``, ``settled``,
-``none``), plus ``settled``'s wait for the final learning rate.
+``none``; the positive leading run: ``lead``, ``positive``, ``settled``, ``steady``,
+``confirmed``) and the median test (on ``P'``: ``thesis``; on ``P``: ``raw``, ``lead``;
+none: the others), plus how long a unit's candidacy must hold before it is dropped
+(:func:`confirmations`): one epoch (``positive``), until the last lr step (``settled``),
+or :data:`CONFIRM_EPOCHS` epochs before it (``steady``) or always (``confirmed``).
 """
 
 from __future__ import annotations
@@ -53,12 +69,16 @@ from typing import Literal
 import numpy as np
 import torch
 
-Rule = Literal["thesis", "raw", "lead", "positive", "settled", "none"]
-RULES: tuple[Rule, ...] = ("thesis", "raw", "lead", "positive", "settled", "none")
+Rule = Literal["thesis", "raw", "lead", "positive", "settled", "steady", "confirmed", "none"]
+RULES: tuple[Rule, ...] = (
+    "thesis", "raw", "lead", "positive", "settled", "steady", "confirmed", "none"
+)  # fmt: skip
 #: Rules whose candidates are the leading run of positive ``P'`` (:func:`n_positive_lead`).
-LEADING_RUN: frozenset[Rule] = frozenset({"lead", "positive", "settled"})
+LEADING_RUN: frozenset[Rule] = frozenset({"lead", "positive", "settled", "steady", "confirmed"})
 #: Rules without a median test.
-NO_MEDIAN_TEST: frozenset[Rule] = frozenset({"positive", "settled", "none"})
+NO_MEDIAN_TEST: frozenset[Rule] = frozenset({"positive", "settled", "steady", "confirmed", "none"})
+#: ``steady`` / ``confirmed``: the consecutive scored epochs a unit must lead the positive run.
+CONFIRM_EPOCHS = 2
 #: The rule ``timr fasttrain`` and the benchmark use unless told otherwise: picked by the
 #: 3-seed benchmark (docs/results.md, "Fast training by layer dropping": the largest mean
 #: ΔT with a mean accuracy loss within 1.5 points).
@@ -112,6 +132,31 @@ def n_positive_lead(std_scores: Sequence[float] | np.ndarray) -> int:
     return n
 
 
+def confirmations(rule: Rule, lr_settled: bool) -> int:
+    """How many consecutive scored epochs (same lr, same head) a unit must be a candidate
+    before ``rule`` drops it, in an epoch at the final learning rate or not (``settled``'s
+    wait for the final lr is not a count: :meth:`.train.TrainConfig.decides`)."""
+    if rule == "confirmed" or (rule == "steady" and not lr_settled):
+        return CONFIRM_EPOCHS
+    return 1
+
+
+def n_confirmed(n_now: int, earlier: Sequence[int], need: int) -> int:
+    """The leading units that were candidates in this epoch and the ``need - 1`` before it.
+
+    ``earlier``: the candidate counts (:attr:`DropDecision.n_candidates`) of the earlier
+    consecutive scored epochs with the same head and learning rate, oldest first. The
+    candidates are a prefix of the head, so a unit has held for ``need`` epochs exactly
+    when it is within the smallest of the last ``need`` counts; fewer epochs than ``need``
+    scored: 0.
+    """
+    if need <= 1:
+        return n_now
+    if len(earlier) < need - 1:
+        return 0
+    return min(n_now, *earlier[len(earlier) - (need - 1) :])
+
+
 def median_rule(candidate_scores: Sequence[float], dropped_scores: Sequence[float]) -> bool:
     """``M_c >= M_d``: candidates' median against the already dropped layers' median.
 
@@ -145,12 +190,18 @@ class DropDecision:
 
 
 def decide(
-    scores: Sequence[float], dropped_scores: Sequence[float], rule: Rule = "thesis"
+    scores: Sequence[float],
+    dropped_scores: Sequence[float],
+    rule: Rule = "thesis",
+    earlier: Sequence[int] = (),
+    need: int = 1,
 ) -> DropDecision:
     """Algorithm 2 lines 25-30 for one epoch: standardise, find ``n*``, apply the median rule.
 
     ``dropped_scores``: the concatenated :attr:`DropDecision.dropped_scores` of the earlier
-    decisions taken with the same ``rule``.
+    decisions taken with the same ``rule``. ``earlier`` and ``need``: drop only the
+    candidates that held for ``need`` consecutive scored epochs (:func:`n_confirmed`;
+    ``need`` from :func:`confirmations`).
     """
     if rule not in RULES:
         raise ValueError(f"rule must be one of {RULES}, got {rule!r}")
@@ -161,7 +212,7 @@ def decide(
     against = [] if rule in NO_MEDIAN_TEST else list(dropped_scores)
     m_c = float(np.median(cand)) if cand else None
     m_d = float(np.median(against)) if against else None
-    n_drop = n if median_rule(cand, against) else 0
+    n_drop = n_confirmed(n, earlier, need) if median_rule(cand, against) else 0
     return DropDecision(
         scores=tuple(float(v) for v in scores),
         standardised=tuple(float(v) for v in std),

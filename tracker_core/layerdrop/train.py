@@ -22,8 +22,11 @@ Choices where Algorithm 2 is open:
   the model warm-up) is set to 60"). Decisions are taken at the end of every epoch after
   the warm-up except the last one and except an epoch that built a cache (lines 11-16 do
   not update the scores); rule ``settled`` also skips the epochs before the last lr step
-  (:meth:`TrainConfig.lr_settled`). ``dropped_at[unit] = k`` means: decided at the end of
-  epoch ``k`` (1-based), absent from training from epoch ``k + 1``.
+  (:meth:`TrainConfig.lr_settled`). Rules ``steady`` / ``confirmed`` drop a unit once it
+  was a candidate at the end of consecutive scored epochs with the same cut and lr
+  (:func:`.score.confirmations`; a drop or an lr step starts the count again).
+  ``dropped_at[unit] = k`` means: decided at the end of epoch ``k`` (1-based), absent
+  from training from epoch ``k + 1``.
 - Scores are computed from the raw mini-batch gradients (before momentum / weight decay)
   of the head's conv units over the whole epoch.
 - The tail runs in eval mode (batch norm on running statistics) both when caching and when
@@ -62,7 +65,14 @@ from tracker_core.layerdrop.blocks import (
 )
 from tracker_core.layerdrop.cache import BatchSource, FeatureCache, ImageSource, build_cache
 from tracker_core.layerdrop.data import DataSplit, ImageData
-from tracker_core.layerdrop.score import DEFAULT_RULE, DropDecision, GradientStats, Rule, decide
+from tracker_core.layerdrop.score import (
+    DEFAULT_RULE,
+    DropDecision,
+    GradientStats,
+    Rule,
+    confirmations,
+    decide,
+)
 
 Strategy = Literal["sgd", "freeze", "drop"]
 STRATEGIES: tuple[Strategy, ...] = ("sgd", "freeze", "drop")
@@ -262,6 +272,10 @@ class _Run:
         self.cut = 0
         self.dropped_at: dict[str, int] = {}
         self.dropped_scores: list[float] = []
+        # candidate counts of the consecutive scored epochs with this (cut, lr), for the
+        # rules that confirm a candidacy over epochs (score.confirmations)
+        self.streak: list[int] = []
+        self.streak_key: tuple[int, float] | None = None
         self.log: list[EpochLog] = []
         self.n_all = count_parameters(model.units)
 
@@ -361,7 +375,18 @@ class _Run:
         """Lines 24-35 of Algorithm 2 at the end of ``epoch`` (not the last, above ``L0``)."""
         if epoch >= self.config.epochs or len(self.model) - self.cut <= self.floor:
             return None
-        decision = decide(list(stats.scores().values()), self.dropped_scores, self.config.rule)
+        config = self.config
+        key = (self.cut, config.lr_at(epoch))
+        if key != self.streak_key:
+            self.streak, self.streak_key = [], key
+        decision = decide(
+            list(stats.scores().values()),
+            self.dropped_scores,
+            config.rule,
+            self.streak,
+            confirmations(config.rule, config.lr_settled(epoch)),
+        )
+        self.streak.append(decision.n_candidates)
         for name in self.model.names[self.cut : self.cut + decision.n_drop]:
             self.dropped_at[name] = epoch
         self.dropped_scores.extend(decision.dropped_scores)
