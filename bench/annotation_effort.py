@@ -225,10 +225,15 @@ def watch_forward(
         time.sleep(POLL)
 
 
-def watch_segments(api: Api, vid: str, gt: np.ndarray, frames: list[int]) -> tuple[int | None, int]:
+def watch_segments(
+    api: Api, vid: str, gt: np.ndarray, frames: list[int], lookahead: int = 0
+) -> tuple[int | None, int]:
     """The same for the segment workflow: once every segment but the tail (forward only)
     is done, a wrong frame before the tail's traced end is final. -> (the first wrong frame
-    or None, the tail frames that will not be tracked because of the correction)."""
+    or None, the tail frames that will not be tracked because of the correction).
+    ``lookahead``: wait until the tail has traced that many frames past the wrong frame
+    (or ended) before answering (``--dump``: the traces then show what follows it; the
+    count is the same)."""
     while True:
         body = api.call("GET", f"/api/videos/{vid}/segments")
         segs = body["segments"]
@@ -243,11 +248,76 @@ def watch_segments(api: Api, vid: str, gt: np.ndarray, frames: list[int]) -> tup
             run = api.call("GET", f"/api/runs/{tail['forward_run']}")
             last = run["last_frame"]
             f = first_wrong(api.track(vid), gt, frames)
-            if f is not None and (f <= tail["start_frame"] or (last is not None and f <= last)):
+            if f is not None and (
+                f <= tail["start_frame"] or (last is not None and f + lookahead <= last)
+            ):
                 # the correction replaces the tail: its frames beyond f will not be tracked
                 # (the worker stops it at its next frame)
                 return f, max(0, tail["frames_total"] - run["frames_done"] - 1)
         time.sleep(POLL)
+
+
+class Dump:
+    """``--dump``: the states the annotator saw (keyframes, segments, the first wrong
+    frame) and the traces of every pass, to replay merge rules offline
+    (``bench/replay_merge.py``)."""
+
+    def __init__(self, api: Api, vid: str) -> None:
+        self.api, self.vid = api, vid
+        self.traces: dict[str, dict[int, list[Any]]] = {}
+        self.final: set[str] = set()
+        self.states: list[dict[str, Any]] = []
+
+    def _trace(self, run_id: str) -> None:
+        if run_id in self.final:
+            return
+        run = self.api.call("GET", f"/api/runs/{run_id}")
+        r = self.api.c.get(f"/api/runs/{run_id}/trace")
+        if r.status_code != 200:
+            return
+        boxes: dict[int, list[Any]] = {}
+        for line in r.text.splitlines():
+            if not line.strip():
+                continue
+            d = json.loads(line)
+            if "header" in d:
+                continue
+            cx, cy, w, h = (float(v) for v in d["box"])
+            boxes[int(d["index"])] = [
+                [cx - w / 2, cy - h / 2, w, h],
+                float(d["confidence"]),
+                bool(d["failed"]),
+                d.get("redetection") is not None,
+            ]
+        self.traces[run_id] = boxes
+        if run["status"] not in ("queued", "running"):
+            self.final.add(run_id)
+
+    def state(self, first_wrong: int | None) -> None:
+        body = self.api.call("GET", f"/api/videos/{self.vid}/segments")
+        keys = self.api.call("GET", f"/api/videos/{self.vid}/keyframes")
+        segs = []
+        for s in body["segments"]:
+            for run_id in (s["forward_run"], s["backward_run"]):
+                if run_id is not None:
+                    self._trace(run_id)
+            segs.append(
+                {
+                    k: s[k]
+                    for k in ("start_frame", "end_frame", "forward_run", "backward_run", "method")
+                }
+            )
+        self.states.append(
+            {
+                "first_wrong": first_wrong,
+                "keyframes": {str(k["frame"]): k["box"] for k in keys},
+                "segments": segs,
+            }
+        )
+
+    def save(self, path: Path) -> None:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        path.write_text(json.dumps({"states": self.states, "traces": self.traces}))
 
 
 def wrong_frames(track: dict[int, list[float]], gt: np.ndarray, frames: list[int]) -> list[int]:
@@ -265,9 +335,12 @@ def annotate(
     review_budget: float,
     merge: str = "crossfade",
     learn_keyframes: int | None = None,
+    dump: Path | None = None,
+    lookahead: int = 0,
 ) -> dict:
     """One simulated annotation of ``seq``; the numbers of it. ``learn_keyframes``: how many
-    other keyframes a TIMR run learns from (None: the server's default)."""
+    other keyframes a TIMR run learns from (None: the server's default); ``dump``: write the
+    states and traces there (the ``segments`` and ``csrt`` loops; see :class:`Dump`)."""
     learn = {} if learn_keyframes is None else {"learn_keyframes": learn_keyframes}
     gt = np.asarray(seq.groundtruth, dtype=np.float64)
     frames = valid_gt(gt)
@@ -283,6 +356,7 @@ def annotate(
     t_upload = time.perf_counter() - t0
     first = frames[0]
     corrections, tracked, inspected = 1, 0, 0
+    dumper: Dump | None = None
     box0 = [float(v) for v in gt[first]]
     try:
         if workflow == "forward":
@@ -362,15 +436,20 @@ def annotate(
                         count(api.call("POST", f"/api/videos/{vid}/review/{f}/accept"))
                         api.wait_segments(vid)
             else:
+                dumper = Dump(api, vid) if dump is not None else None
                 while True:
-                    f, unfinished = watch_segments(api, vid, gt, frames)
+                    f, unfinished = watch_segments(api, vid, gt, frames, lookahead)
                     tracked -= unfinished  # passes cut short by the correction
+                    if dumper is not None:
+                        dumper.state(f)
                     if f is None:
                         break
                     keyframe(f, [float(v) for v in gt[f]], wait=False)
                     corrections += 1
         track = api.track(vid)
         wrong = wrong_frames(track, gt, frames)
+        if dumper is not None and dump is not None:
+            dumper.save(dump / f"{seq.name}_{workflow}_s{seed}.json")
     finally:
         with suppress(RuntimeError):
             api.call("DELETE", f"/api/videos/{vid}")
@@ -494,6 +573,18 @@ def main(argv: list[str] | None = None) -> int:
         help="TIMR runs learn from this many other keyframes (0: off; default: the server's); "
         "the TIMR workflows' results are then named WORKFLOW+kfN",
     )
+    p.add_argument(
+        "--dump",
+        type=Path,
+        default=None,
+        help="write the states and pass traces of the segments/csrt loops to this folder",
+    )
+    p.add_argument(
+        "--dump-lookahead",
+        type=int,
+        default=40,
+        help="with --dump: let the tail trace this many frames past each wrong frame",
+    )
     args = p.parse_args(argv)
     workflows = [w.strip() for w in args.workflows.split(",") if w.strip()]
     unknown = sorted(set(workflows) - set(WORKFLOWS))
@@ -555,7 +646,15 @@ def main(argv: list[str] | None = None) -> int:
                     if any(r["seed"] == seed for r in entry["runs"]):
                         continue
                     r = annotate(
-                        api, seq, wf, seed, args.review_budget, args.merge, args.learn_keyframes
+                        api,
+                        seq,
+                        wf,
+                        seed,
+                        args.review_budget,
+                        args.merge,
+                        args.learn_keyframes,
+                        args.dump,
+                        args.dump_lookahead if args.dump else 0,
                     )
                     entry["runs"].append(r)
                     print(
