@@ -178,7 +178,8 @@ CREATE TABLE IF NOT EXISTS annotation_workflows (
     created_at REAL NOT NULL,
     method TEXT NOT NULL DEFAULT 'track' CHECK (method IN ('track', 'interpolate')),
     merge TEXT NOT NULL DEFAULT 'crossfade',
-    learn_keyframes INTEGER NOT NULL
+    learn_keyframes INTEGER NOT NULL,
+    fallback INTEGER NOT NULL DEFAULT 1
 );
 -- the user keyframes a TIMR run learns from besides its start (a JSON list of [frame, x, y,
 -- w, h]), chosen when it is queued so that a resume learns the same ones
@@ -213,6 +214,9 @@ XYWH = tuple[float, float, float, float]
 #: fewer corrections in bench/annotation_effort.py (segments, seed 0; docs/results.md).
 LEARN_KEYFRAMES = 4
 MAX_LEARN_KEYFRAMES = 16
+#: New workflows interpolate a segment's frames where no pass is to be trusted
+#: (:func:`app.annotation.merge.bridge_untrusted`; docs/results.md, issue 14).
+FALLBACK = True
 
 
 @dataclass(frozen=True, slots=True)
@@ -242,6 +246,7 @@ class WorkflowRecord:
     method: Literal["track", "interpolate"] = "track"  # of segments no earlier one covered
     merge: MergeRule = "crossfade"  # how forward and backward passes combine
     learn_keyframes: int = LEARN_KEYFRAMES  # passes learn from this many other keyframes
+    fallback: bool = FALLBACK  # untrusted stretches interpolated (app.annotation.merge)
 
 
 @dataclass(frozen=True, slots=True)
@@ -310,14 +315,17 @@ class AnnotationStoreMixin:
 
     def get_workflow(self, video_id: str) -> WorkflowRecord | None:
         rows = self._query("SELECT * FROM annotation_workflows WHERE video_id = ?", (video_id,))
-        return WorkflowRecord(**dict(rows[0])) if rows else None
+        if not rows:
+            return None
+        row = dict(rows[0])
+        return WorkflowRecord(**{**row, "fallback": bool(row["fallback"])})
 
     def put_workflow(self, wf: WorkflowRecord) -> None:
         with self._tx() as c:
             c.execute(
                 "INSERT OR REPLACE INTO annotation_workflows "
                 "(video_id, tracker, seed, weights, revision, created_at, method, merge, "
-                "learn_keyframes) VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?)",
+                "learn_keyframes, fallback) VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, ?)",
                 (
                     wf.video_id,
                     wf.tracker,
@@ -328,6 +336,7 @@ class AnnotationStoreMixin:
                     wf.method,
                     wf.merge,
                     wf.learn_keyframes,
+                    int(wf.fallback),
                 ),
             )
 
@@ -396,6 +405,11 @@ class Store(AnnotationStoreMixin):
                 self._conn.execute(
                     "ALTER TABLE annotation_workflows ADD COLUMN learn_keyframes INTEGER NOT NULL "
                     f"DEFAULT {LEARN_KEYFRAMES}"
+                )
+            if "fallback" not in cols:  # older workflows keep the track they had
+                self._conn.execute(
+                    "ALTER TABLE annotation_workflows ADD COLUMN fallback INTEGER NOT NULL "
+                    "DEFAULT 0"
                 )
             self._conn.execute(f"PRAGMA user_version={SCHEMA_VERSION}")
 

@@ -8,6 +8,7 @@ from typing import Annotated, Literal
 from pydantic import BaseModel, ConfigDict, Field
 
 from app.db import (
+    FALLBACK,
     LEARN_KEYFRAMES,
     MAX_LEARN_KEYFRAMES,
     AnnotationRecord,
@@ -253,6 +254,12 @@ class WorkflowIn(_Strict):
         description="each TIMR pass learns from this many of the other keyframes (the "
         f"nearest to where it starts) besides its own; 0: off (new workflows: {LEARN_KEYFRAMES})",
     )
+    fallback: bool | None = Field(
+        None,
+        description="interpolate a segment's frames where no pass is to be trusted (every "
+        "pass failed, re-detected or below the confidence threshold) between the trusted "
+        f"boxes around them; new workflows: {str(FALLBACK).lower()}",
+    )
 
 
 class WorkflowOut(BaseModel):
@@ -263,6 +270,7 @@ class WorkflowOut(BaseModel):
     method: Literal["track", "interpolate"]
     merge: MergeName
     learn_keyframes: int
+    fallback: bool
     revision: int
 
 

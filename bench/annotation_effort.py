@@ -36,7 +36,9 @@ not run to the end of the video after each correction. Workflows:
   i.e. missed.
 
 ``--learn-keyframes N`` sets how many other keyframes each TIMR run learns from (0: off;
-results named ``WORKFLOW+kfN``; without it the server's default).
+results named ``WORKFLOW+kfN``; without it the server's default); ``--fallback on|off``
+the interpolation of a segment's untrusted stretches (``app.annotation.merge``; results
+named ``WORKFLOW+fb1`` / ``+fb0``; without it the server's default).
 
 ``interpolate`` and ``csrt`` are deterministic and run once (seed 0); the TIMR workflows
 run once per seed. Results are written to ``--json`` after every sequence (a partial run
@@ -337,10 +339,13 @@ def annotate(
     learn_keyframes: int | None = None,
     dump: Path | None = None,
     lookahead: int = 0,
+    fallback: bool | None = None,
 ) -> dict:
     """One simulated annotation of ``seq``; the numbers of it. ``learn_keyframes``: how many
-    other keyframes a TIMR run learns from (None: the server's default); ``dump``: write the
-    states and traces there (the ``segments`` and ``csrt`` loops; see :class:`Dump`)."""
+    other keyframes a TIMR run learns from (None: the server's default); ``fallback``: the
+    workflow's interpolation of untrusted stretches on or off (None: the server's default);
+    ``dump``: write the states and traces there (the ``segments`` and ``csrt`` loops; see
+    :class:`Dump`)."""
     learn = {} if learn_keyframes is None else {"learn_keyframes": learn_keyframes}
     gt = np.asarray(seq.groundtruth, dtype=np.float64)
     frames = valid_gt(gt)
@@ -395,6 +400,7 @@ def annotate(
                     "method": method,
                     "merge": merge,
                     **learn,
+                    **({} if fallback is None else {"fallback": fallback}),
                 },
             )
 
@@ -574,6 +580,13 @@ def main(argv: list[str] | None = None) -> int:
         "the TIMR workflows' results are then named WORKFLOW+kfN",
     )
     p.add_argument(
+        "--fallback",
+        choices=("on", "off"),
+        default=None,
+        help="the segment workflows' interpolation of untrusted stretches (default: the "
+        "server's); the results are then named WORKFLOW+fb1 / +fb0",
+    )
+    p.add_argument(
         "--dump",
         type=Path,
         default=None,
@@ -639,6 +652,8 @@ def main(argv: list[str] | None = None) -> int:
                 )
                 if args.learn_keyframes is not None and wf in ("forward", "segments", "review"):
                     key += f"+kf{args.learn_keyframes}"
+                if args.fallback is not None and wf in ("segments", "csrt", "review"):
+                    key += "+fb1" if args.fallback == "on" else "+fb0"
                 entry = results.setdefault(key, {}).setdefault(
                     seq.name, {"frames": len(valid_gt(np.asarray(seq.groundtruth))), "runs": []}
                 )
@@ -655,6 +670,7 @@ def main(argv: list[str] | None = None) -> int:
                         args.learn_keyframes,
                         args.dump,
                         args.dump_lookahead if args.dump else 0,
+                        None if args.fallback is None else args.fallback == "on",
                     )
                     entry["runs"].append(r)
                     print(

@@ -38,7 +38,15 @@ from collections.abc import Collection
 from dataclasses import dataclass, replace
 from typing import Literal
 
-from app.annotation.merge import XYWH, MergedBox, PassBox, hold, interpolate, merge_passes
+from app.annotation.merge import (
+    XYWH,
+    MergedBox,
+    PassBox,
+    bridge_untrusted,
+    hold,
+    interpolate,
+    merge_passes,
+)
 from app.annotation.review import ReviewItem, review_list
 from app.annotation.state import AnnotationManager  # noqa: F401  (re-exported)
 from app.db import (
@@ -85,6 +93,7 @@ def ensure_workflow(
     method: Method | None = None,
     merge: MergeRule | None = None,
     learn_keyframes: int | None = None,
+    fallback: bool | None = None,
 ) -> WorkflowRecord:
     """The video's workflow row, created (TIMR MT, seed 0, default weights, ``track``) or
     updated."""
@@ -99,6 +108,7 @@ def ensure_workflow(
         method=method or wf.method,
         merge=merge or wf.merge,
         learn_keyframes=wf.learn_keyframes if learn_keyframes is None else learn_keyframes,
+        fallback=wf.fallback if fallback is None else fallback,
     )
     if changed != wf or services.store.get_workflow(video.id) is None:
         services.store.put_workflow(changed)
@@ -435,10 +445,13 @@ class MergedTrack:
 
 
 def merged(services: Services, video: VideoRecord) -> MergedTrack:
-    """The workflow's merged track: keyframes, then each segment's merge or interpolation."""
+    """The workflow's merged track: keyframes, then each segment's merge or interpolation
+    (and, with the workflow's ``fallback``, its untrusted stretches interpolated)."""
     keys = {k.frame: k for k in services.store.list_annotations(video.id)}
     wf = services.store.get_workflow(video.id)
     rule: MergeRule = "crossfade" if wf is None else wf.merge
+    fallback = wf is not None and wf.fallback
+    threshold = _threshold(services)
     boxes: dict[int, MergedBox] = {}
     runs: dict[int, str] = {}
     fwd_all: dict[int, PassBox] = {}
@@ -464,7 +477,12 @@ def merged(services: Services, video: VideoRecord) -> MergedTrack:
         }
         fwd_all.update(fwd)
         bwd_all.update(bwd)
-        for f, m in merge_passes(a, b, fwd, bwd, rule).items():
+        seg_boxes = merge_passes(a, b, fwd, bwd, rule)
+        if fallback and seg.start_box is not None and seg.end_box is not None:
+            seg_boxes = bridge_untrusted(
+                a, seg.start_box, b, seg.end_box, seg_boxes, fwd, bwd, threshold
+            )
+        for f, m in seg_boxes.items():
             boxes[f] = m
             if m.source == "forward" and seg.forward_run:
                 runs[f] = seg.forward_run
@@ -496,7 +514,11 @@ def video_track(services: Services, video: VideoRecord) -> list[TrackEntry]:
     ]
 
 
+def _threshold(services: Services) -> float:
+    """The tracker's failure threshold: below it a pass box is doubtful."""
+    return (services.settings.tracker_params or TrackerParams()).confidence_threshold
+
+
 def review(services: Services, video: VideoRecord) -> list[ReviewItem]:
     m = merged(services, video)
-    threshold = (services.settings.tracker_params or TrackerParams()).confidence_threshold
-    return review_list(m.boxes, m.forward, m.backward, m.keyframes, threshold)
+    return review_list(m.boxes, m.forward, m.backward, m.keyframes, _threshold(services))

@@ -45,6 +45,19 @@ forward from each keyframe would give).
 Interpolation (CVAT's): x, y, w, h linear between the two keyframes; after the last
 keyframe the box stays (there is nothing to interpolate towards); before the first one
 there is no box.
+
+**The fallback** (:func:`bridge_untrusted`, on by default: ``PUT .../workflow
+{"fallback": false}`` switches it off): inside a segment with a keyframe at both ends, a
+stretch of frames where no pass is to be trusted is interpolated instead (``interpolated``),
+between the boxes that bound it: the last trusted frame before the stretch (or keyframe
+``a``) and the first after it (or keyframe ``b``). A pass box is *doubtful* when the
+tracker reports it failed or re-detected there, or its confidence is below the threshold;
+a frame is untrusted when every pass that reached it is doubtful (one doubtful pass with
+the other confident is not enough: a TIMR pass often fails with its box still right, see
+Bolt2 above). Where the target is hidden (an occlusion), both trackers lose it and report
+so, and the straight line between the views before and after is the better guess. The
+head (before the first keyframe) and the tail (after the last) have nothing to interpolate
+towards and are left as they are.
 """
 
 from __future__ import annotations
@@ -110,6 +123,50 @@ def interpolate(a: int, box_a: XYWH, b: int, box_b: XYWH) -> dict[int, MergedBox
 def hold(a: int, box: XYWH, end: int) -> dict[int, MergedBox]:
     """Frames after the last keyframe ``a`` up to ``end`` (exclusive): its box."""
     return {f: MergedBox(tuple(float(v) for v in box), "interpolated") for f in range(a + 1, end)}  # type: ignore[misc]
+
+
+def doubtful(p: PassBox, threshold: float) -> bool:
+    """The tracker itself says the box may be wrong: failed, re-detected, or a confidence
+    below ``threshold`` (no confidence, as CSRT's, is no doubt)."""
+    return p.failed or p.redetected or (math.isfinite(p.confidence) and p.confidence < threshold)
+
+
+def bridge_untrusted(
+    a: int,
+    box_a: XYWH,
+    b: int,
+    box_b: XYWH,
+    track: Mapping[int, MergedBox],
+    forward: Mapping[int, PassBox],
+    backward: Mapping[int, PassBox],
+    threshold: float = 0.5,
+) -> dict[int, MergedBox]:
+    """The fallback (see the module doc): ``track`` (the segment's merged frames strictly
+    between keyframes ``a`` and ``b``) with every stretch of untrusted frames interpolated
+    between the trusted boxes that bound it. Frames no pass reached yet are left out (a
+    live segment) and bound no stretch."""
+    out = dict(track)
+
+    def untrusted(f: int) -> bool:
+        passes = [p for p in (forward.get(f), backward.get(f)) if p is not None]
+        return bool(passes) and all(doubtful(p, threshold) for p in passes)
+
+    anchor_f, anchor_box = a, box_a  # the last trusted box so far
+    stretch: list[int] = []
+    for f in range(a + 1, b + 1):
+        if f < b and f not in track:  # not reached yet: nothing to bridge across
+            stretch = []
+            anchor_f = -1
+            continue
+        if f < b and untrusted(f):
+            stretch.append(f)
+            continue
+        end_box = box_b if f == b else track[f].box
+        if stretch and anchor_f >= 0:
+            out.update(interpolate(anchor_f, anchor_box, f, end_box))  # = the stretch
+        stretch = []
+        anchor_f, anchor_box = f, end_box
+    return out
 
 
 def _score(p: PassBox, q: PassBox, prior: float) -> float:

@@ -51,6 +51,7 @@ def _workflow_out(wf: WorkflowRecord) -> WorkflowOut:
         method=wf.method,
         merge=wf.merge,
         learn_keyframes=wf.learn_keyframes,
+        fallback=wf.fallback,
         revision=wf.revision,
     )
 
@@ -141,6 +142,7 @@ async def put_workflow(video_id: VideoId, body: WorkflowIn, services: ServicesDe
             body.method,
             body.merge,
             body.learn_keyframes,
+            body.fallback,
         )
         m.sync(services, video, wf)  # keyframes stored before the workflow existed
     return _workflow_out(wf)

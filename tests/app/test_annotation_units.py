@@ -8,7 +8,16 @@ import math
 import pytest
 
 from app.annotation.manager import wanted_segments
-from app.annotation.merge import PassBox, hold, interpolate, iou, merge_passes
+from app.annotation.merge import (
+    MergedBox,
+    PassBox,
+    bridge_untrusted,
+    doubtful,
+    hold,
+    interpolate,
+    iou,
+    merge_passes,
+)
 from app.annotation.review import review_list
 from app.db import AnnotationRecord
 
@@ -216,3 +225,76 @@ def test_pass_cache_reads_a_growing_trace_incrementally(tmp_path):
     same()
     assert len(cache.passes(data, run_id)) == 2
     assert cache.passes(data, None) == {} and cache.passes(data, "fedcba9876543210") == {}
+
+
+# --------------------------------------------------------------------------- the fallback
+
+A, B = (0.0, 10.0, 20.0, 20.0), (100.0, 10.0, 20.0, 20.0)  # keyframes 0 and 10
+
+
+def _bridged(fwd, bwd, threshold=0.5):
+    merged = merge_passes(0, 10, fwd, bwd)
+    return merged, bridge_untrusted(0, A, 10, B, merged, fwd, bwd, threshold)
+
+
+def test_doubtful_boxes():
+    assert doubtful(_p(0.0, 0.3), 0.5) and not doubtful(_p(0.0, 0.5), 0.5)
+    assert doubtful(_p(0.0, 0.99, failed=True), 0.5)
+    assert doubtful(_p(0.0, 0.99, redetected=True), 0.5)
+    assert not doubtful(_p(0.0), 0.5)  # no score (CSRT): no doubt
+
+
+def test_an_occlusion_is_bridged_between_the_trusted_boxes_around_it():
+    # Frames 1..3: the forward pass is sure (x = 10, 20, 30), the backward one lost; 4..6:
+    # both lost the target (failed / low confidence, boxes on the occluder at x = 0);
+    # 7..9: the backward pass is sure (x = 70, 80, 90), the forward one lost.
+    fwd = {f: _p(10.0 * f, 0.9) for f in (1, 2, 3)}
+    fwd |= {f: _p(0.0, 0.2, failed=True) for f in range(4, 10)}
+    bwd = {f: _p(10.0 * f, 0.9) for f in (7, 8, 9)}
+    bwd |= {f: _p(0.0, 0.4) for f in range(1, 4)} | {f: _p(0.0, 0.1) for f in (4, 5, 6)}
+    merged, out = _bridged(fwd, bwd)
+    assert {merged[f].source for f in (4, 5, 6)} == {"merged"}  # the lost passes agree
+    # 4..6 on the line from frame 3 (x = 30) to frame 7 (x = 70): 40, 50, 60
+    assert [out[f].box for f in (4, 5, 6)] == [
+        (40.0, 10.0, 20.0, 20.0),
+        (50.0, 10.0, 20.0, 20.0),
+        (60.0, 10.0, 20.0, 20.0),
+    ]
+    assert {out[f].source for f in (4, 5, 6)} == {"interpolated"}
+    # frames where one pass is sure keep the merge (here: the disagreement rule's forward box)
+    assert all(out[f] == merged[f] for f in (1, 2, 3, 7, 8, 9))
+    assert out[2].box == fwd[2].box and out[8].source == "forward"
+
+
+def test_one_sure_pass_is_enough_and_a_whole_untrusted_segment_is_interpolated():
+    # the backward pass failed everywhere, the forward one only on 5: nothing changes
+    fwd = {f: _p(10.0 * f, 0.9) for f in range(1, 10)} | {5: _p(50.0, 0.9, failed=True)}
+    bwd = {f: _p(10.0 * f, 0.1, failed=True) for f in range(1, 10)}
+    fwd_only = {f: p for f, p in fwd.items() if f != 5}
+    merged, out = _bridged(fwd_only | {5: _p(50.0, 0.9)}, bwd)
+    assert out == merged
+    # both passes doubtful on every frame: CVAT's interpolation between the keyframes
+    _, out = _bridged({f: _p(3.0, 0.3) for f in range(1, 10)}, bwd)
+    assert out == interpolate(0, A, 10, B)
+    # a lower threshold trusts the forward pass's 0.3
+    merged, out = _bridged({f: _p(3.0, 0.3) for f in range(1, 10)}, bwd, threshold=0.25)
+    assert out == merged
+
+
+def test_frames_no_pass_reached_yet_bound_no_stretch():
+    # A live segment: the forward pass reached 1..4 (doubtful from 3), nothing else yet.
+    fwd = {1: _p(10.0, 0.9), 2: _p(20.0, 0.9), 3: _p(0.0, 0.1), 4: _p(0.0, 0.1)}
+    merged, out = _bridged(fwd, {})
+    assert sorted(out) == [1, 2, 3, 4] and out == merged  # 3, 4: not bridged towards 10
+    # the backward pass arrives on 5..9, doubtful down to 5: 3..5 bridged from 2 to 6
+    bwd = {f: _p(10.0 * f, 0.9) for f in (6, 7, 8, 9)} | {5: _p(0.0, 0.2, redetected=True)}
+    _, out = _bridged(fwd, bwd)
+    assert [out[f].box[0] for f in (3, 4, 5)] == [30.0, 40.0, 50.0]
+    assert [out[f].source for f in (2, 3, 6)] == ["forward", "interpolated", "backward"]
+
+
+def test_csrt_passes_are_never_bridged():
+    fwd = {f: _p(0.0) for f in range(1, 10)}
+    bwd = {f: _p(100.0) for f in range(1, 10)}
+    merged, out = _bridged(fwd, bwd)
+    assert out == merged and isinstance(out[1], MergedBox)

@@ -1,0 +1,112 @@
+"""The fallback through the API: where the target is hidden, both passes of a segment fail
+and the merged track interpolates those frames (``interpolated``) between the trusted boxes
+around them; ``PUT .../workflow {"fallback": false}`` gives the passes' merge back, and
+frames where a pass is sure are the same either way."""
+
+from __future__ import annotations
+
+import json
+import sqlite3
+import time
+
+import numpy as np
+import pytest
+
+from app.annotation.merge import PassBox, doubtful
+from app.db import FALLBACK, Store
+from tests.app.helpers import running_app, synthetic, upload
+from tracker_core.synthetic import write_video
+
+N = 30
+HIDDEN = range(12, 19)  # frames where the whole picture is grey: the target is gone
+
+
+@pytest.fixture(scope="module")
+def clip(tmp_path_factory):
+    seq = synthetic(N, seed=5)
+    frames = np.array(seq.frames)
+    frames[HIDDEN.start : HIDDEN.stop] = 128
+    path = tmp_path_factory.mktemp("clip") / "hidden.mp4"
+    write_video(frames, path, fps=25.0)
+    return path.read_bytes(), seq.groundtruth
+
+
+def _wait_idle(client, video_id: str, timeout: float = 300.0) -> dict:
+    deadline = time.monotonic() + timeout
+    while True:
+        body = client.get(f"/api/videos/{video_id}/segments").json()
+        if not body["busy"]:
+            return body
+        assert time.monotonic() < deadline, body
+        time.sleep(0.05)
+
+
+def _passes(client, run_id: str) -> dict[int, PassBox]:
+    out = {}
+    for line in client.get(f"/api/runs/{run_id}/trace").text.splitlines()[1:]:
+        d = json.loads(line)
+        cx, cy, w, h = d["box"]  # the trace's boxes are centred
+        out[d["index"]] = PassBox(
+            (cx - w / 2, cy - h / 2, w, h),
+            d["confidence"],
+            d["failed"],
+            d["redetection"] is not None,
+        )
+    return out
+
+
+def _track(client, video_id: str) -> dict[int, dict]:
+    body = client.get(f"/api/videos/{video_id}/track", params={"format": "json"}).json()
+    return {e["frame"]: e for e in body["track"]}
+
+
+def test_hidden_frames_are_interpolated_and_the_switch_turns_it_off(tmp_path, clip):
+    data, gt = clip
+    a, b = 8, 22
+    with running_app(tmp_path) as client:
+        vid = upload(client, data).json()["id"]
+        wf = client.put(f"/api/videos/{vid}/workflow", json={"seed": 0}).json()
+        assert wf["fallback"] is FALLBACK is True
+        for f in (a, b):
+            box = [float(v) for v in gt[f]]
+            client.post(f"/api/videos/{vid}/keyframes", json={"frame": f, "box": box})
+        seg = next(s for s in _wait_idle(client, vid)["segments"] if s["start_frame"] == a)
+        fwd, bwd = _passes(client, seg["forward_run"]), _passes(client, seg["backward_run"])
+        untrusted = [f for f in range(a + 1, b) if doubtful(fwd[f], 0.5) and doubtful(bwd[f], 0.5)]
+        assert untrusted == list(HIDDEN), untrusted  # the grey frames, and only they
+        on = _track(client, vid)
+        wf = client.put(f"/api/videos/{vid}/workflow", json={"fallback": False}).json()
+        assert wf["fallback"] is False
+        assert client.get(f"/api/videos/{vid}/workflow").json()["fallback"] is False
+        off = _track(client, vid)
+        assert sorted(on) == sorted(off) == list(range(N))
+        for f in range(N):
+            if f in untrusted:
+                assert on[f]["source"] == "interpolated" and on[f]["run"] is None
+                assert off[f]["source"] in ("forward", "backward", "merged")
+            else:
+                assert on[f] == off[f]
+        # the stretch lies on the line between the boxes around it (frames 11 and 19)
+        lo, hi = np.array(on[11]["box"]), np.array(on[19]["box"])
+        for f in HIDDEN:
+            assert np.allclose(on[f]["box"], lo + (f - 11) / 8 * (hi - lo), atol=1e-3)
+        assert client.put(f"/api/videos/{vid}/workflow", json={"fallback": "x"}).status_code == 422
+
+
+def test_an_old_database_keeps_its_workflows_without_the_fallback(tmp_path):
+    path = tmp_path / "timr.db"
+    with sqlite3.connect(path) as c:  # the table as it was before the fallback
+        c.execute(
+            "CREATE TABLE annotation_workflows (video_id TEXT PRIMARY KEY, tracker TEXT NOT "
+            "NULL, seed INTEGER NOT NULL, weights TEXT NOT NULL, revision INTEGER NOT NULL "
+            "DEFAULT 0, created_at REAL NOT NULL, method TEXT NOT NULL DEFAULT 'track', "
+            "merge TEXT NOT NULL DEFAULT 'crossfade', learn_keyframes INTEGER NOT NULL)"
+        )
+        c.execute(
+            "INSERT INTO annotation_workflows VALUES "
+            "('v1', 'timr-mt', 0, 'default', 3, 1.0, 'track', 'crossfade', 2)"
+        )
+    store = Store(path)
+    wf = store.get_workflow("v1")
+    assert wf is not None and wf.fallback is False and wf.learn_keyframes == 2
+    store.close()
