@@ -261,14 +261,15 @@ def watch_segments(
 
 class Dump:
     """``--dump``: the states the annotator saw (keyframes, segments, the first wrong
-    frame) and the traces of every pass, to replay merge rules offline
-    (``bench/replay_merge.py``)."""
+    frame), the workflow's settings and the traces of every pass, to replay the merge
+    offline (``--replay``, :func:`replay`)."""
 
     def __init__(self, api: Api, vid: str) -> None:
         self.api, self.vid = api, vid
         self.traces: dict[str, dict[int, list[Any]]] = {}
         self.final: set[str] = set()
         self.states: list[dict[str, Any]] = []
+        self.workflow = api.call("GET", f"/api/videos/{vid}/workflow")
 
     def _trace(self, run_id: str) -> None:
         if run_id in self.final:
@@ -319,7 +320,84 @@ class Dump:
 
     def save(self, path: Path) -> None:
         path.parent.mkdir(parents=True, exist_ok=True)
-        path.write_text(json.dumps({"states": self.states, "traces": self.traces}))
+        path.write_text(
+            json.dumps({"workflow": self.workflow, "states": self.states, "traces": self.traces})
+        )
+
+
+def _replayed_track(
+    state: dict[str, Any], traces: dict[str, Any], merge: str, fallback: bool, threshold: float
+) -> dict[int, tuple[float, float, float, float]]:
+    """The merged track of a dumped state, as the server computes it
+    (``app.annotation.manager.merged``, the same functions)."""
+    from app.annotation.merge import PassBox, bridge_untrusted, merge_passes
+
+    keys = {int(f): tuple(float(v) for v in b) for f, b in state["keyframes"].items()}
+    boxes: dict[int, Any] = {}
+    for seg in state["segments"]:
+        a, b = seg["start_frame"], seg["end_frame"]
+        inside = range(a + 1, b)
+        fwd, bwd = (
+            {
+                int(f): PassBox(tuple(v[0]), v[1], v[2], v[3])
+                for f, v in traces.get(run or "", {}).items()
+                if int(f) in inside
+            }
+            for run in (seg["forward_run"], seg["backward_run"])
+        )
+        merged = merge_passes(a, b, fwd, bwd, merge)  # type: ignore[arg-type]
+        if fallback and a in keys and b in keys:
+            merged = bridge_untrusted(a, keys[a], b, keys[b], merged, fwd, bwd, threshold)
+        boxes.update({f: m.box for f, m in merged.items()})
+    boxes.update(keys)
+    return boxes
+
+
+def replay(dump: Path, roots: list[Path], threshold: float = 0.5) -> dict[str, Any]:
+    """Replay every dumped state with the fallback off and on: the merge is a pure function
+    of the passes and keyframes, so where both give the same first wrong frame in every
+    state the annotator makes the same corrections, the passes are the same, and a run
+    with the other setting would count exactly the same corrections. Per dump: the states,
+    those whose first wrong frame differs (the first one: where the runs would part), and
+    the frames with ground truth the fallback changes, breaks (IoU >= 0.5 -> < 0.5) and
+    fixes."""
+    gts = {
+        s.name: np.asarray(s.groundtruth, dtype=np.float64)
+        for root in roots
+        for s in find_sequences(root)
+    }
+    out: dict[str, Any] = {}
+    for path in sorted(dump.glob("*.json")):
+        d = json.loads(path.read_text())
+        name = path.stem.rsplit("_", 2)[0]
+        gt = gts[name]
+        frames = valid_gt(gt)
+        merge = d.get("workflow", {}).get("merge", "crossfade")
+        used = bool(d.get("workflow", {}).get("fallback", False))
+        row = {"states": 0, "reproduced": 0, "differ": 0, "first_differ": None}
+        row |= {"changed": 0, "broken": 0, "fixed": 0}
+        for i, st in enumerate(d["states"]):
+            tracks = {
+                fb: _replayed_track(st, d["traces"], merge, fb, threshold) for fb in (False, True)
+            }
+            wrong = {fb: first_wrong(t, gt, frames) for fb, t in tracks.items()}
+            row["states"] += 1
+            row["reproduced"] += wrong[used] == st["first_wrong"]
+            if wrong[False] != wrong[True]:
+                row["differ"] += 1
+                if row["first_differ"] is None:
+                    row["first_differ"] = i
+            for f in frames:
+                off, on = tracks[False].get(f), tracks[True].get(f)
+                if off is None or on is None or off == on:
+                    continue
+                row["changed"] += 1
+                ok_off, ok_on = iou(off, gt[f]) >= IOU_OK, iou(on, gt[f]) >= IOU_OK
+                row["broken"] += ok_off and not ok_on
+                row["fixed"] += ok_on and not ok_off
+        out[path.stem] = row
+        print(path.stem, row, flush=True)
+    return out
 
 
 def wrong_frames(track: dict[int, list[float]], gt: np.ndarray, frames: list[int]) -> list[int]:
@@ -598,7 +676,19 @@ def main(argv: list[str] | None = None) -> int:
         default=40,
         help="with --dump: let the tail trace this many frames past each wrong frame",
     )
+    p.add_argument(
+        "--replay",
+        type=Path,
+        default=None,
+        help="replay a --dump folder with the fallback off and on (no server, no tracker; "
+        "--root: where its sequences' ground truth is) and write that to --json",
+    )
     args = p.parse_args(argv)
+    if args.replay is not None:
+        result = replay(args.replay, args.root)
+        if args.json:
+            args.json.write_text(json.dumps(result, indent=1))
+        return 0
     workflows = [w.strip() for w in args.workflows.split(",") if w.strip()]
     unknown = sorted(set(workflows) - set(WORKFLOWS))
     if unknown:
