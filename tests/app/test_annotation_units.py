@@ -245,25 +245,34 @@ def test_doubtful_boxes():
 
 
 def test_an_occlusion_is_bridged_between_the_trusted_boxes_around_it():
-    # Frames 1..3: the forward pass is sure (x = 10, 20, 30), the backward one lost; 4..6:
-    # both lost the target (failed / low confidence, boxes on the occluder at x = 0);
-    # 7..9: the backward pass is sure (x = 70, 80, 90), the forward one lost.
-    fwd = {f: _p(10.0 * f, 0.9) for f in (1, 2, 3)}
-    fwd |= {f: _p(0.0, 0.2, failed=True) for f in range(4, 10)}
+    # Frames 1..3: the forward pass is sure (x = 10, 20, 30), the backward one lost (x = 0,
+    # unsure); 4..6: the target is hidden, both passes failed (boxes on the occluder at
+    # x = 0); 7..9: it is back, both passes sure on it (x = 70, 80, 90).
+    fwd = {f: _p(10.0 * f, 0.9) for f in (1, 2, 3, 7, 8, 9)}
+    fwd |= {f: _p(0.0, 0.2, failed=True) for f in (4, 5, 6)}
     bwd = {f: _p(10.0 * f, 0.9) for f in (7, 8, 9)}
-    bwd |= {f: _p(0.0, 0.4) for f in range(1, 4)} | {f: _p(0.0, 0.1) for f in (4, 5, 6)}
+    bwd |= {f: _p(0.0, 0.4) for f in (1, 2, 3)} | {f: _p(0.0, 0.1) for f in (4, 5, 6)}
     merged, out = _bridged(fwd, bwd)
     assert {merged[f].source for f in (4, 5, 6)} == {"merged"}  # the lost passes agree
     # 4..6 on the line from frame 3 (x = 30) to frame 7 (x = 70): 40, 50, 60
-    assert [out[f].box for f in (4, 5, 6)] == [
-        (40.0, 10.0, 20.0, 20.0),
-        (50.0, 10.0, 20.0, 20.0),
-        (60.0, 10.0, 20.0, 20.0),
-    ]
+    assert [out[f].box for f in (4, 5, 6)] == [(x, 10.0, 20.0, 20.0) for x in (40.0, 50.0, 60.0)]
     assert {out[f].source for f in (4, 5, 6)} == {"interpolated"}
-    # frames where one pass is sure keep the merge (here: the disagreement rule's forward box)
+    # frames where a pass is sure keep the merge
     assert all(out[f] == merged[f] for f in (1, 2, 3, 7, 8, 9))
-    assert out[2].box == fwd[2].box and out[8].source == "forward"
+    assert out[2] == MergedBox(fwd[2].box, "forward") and out[8].source == "merged"
+
+
+def test_a_sure_pass_the_merge_did_not_take_still_trusts_the_frame():
+    # 7..9: only the backward pass is sure; the forward one stays lost (failed). The merge
+    # keeps the forward box where the passes disagree (see merge_passes), and the fallback
+    # does not overrule it: one sure pass makes a frame trusted. So 4..6 are bridged from
+    # frame 3 (x = 30) towards frame 7's merged (forward) box, x = 0.
+    fwd = {f: _p(10.0 * f, 0.9) for f in (1, 2, 3)}
+    fwd |= {f: _p(0.0, 0.2, failed=True) for f in range(4, 10)}
+    bwd = {f: _p(10.0 * f, 0.9) for f in (7, 8, 9)} | {f: _p(0.0, 0.1) for f in range(1, 7)}
+    merged, out = _bridged(fwd, bwd)
+    assert [out[f].source for f in (7, 8, 9)] == ["forward"] * 3 and out[8].box[0] == 0.0
+    assert [out[f].box[0] for f in (4, 5, 6)] == [22.5, 15.0, 7.5]
 
 
 def test_one_sure_pass_is_enough_and_a_whole_untrusted_segment_is_interpolated():
