@@ -82,13 +82,19 @@ class Config:
         return f"{self.model}_{self.data}_w{w}_n{self.max_train}_e{self.epochs}-{self.warmup}{lr}"
 
 
-CORE_RUNS = ("sgd", f"drop-{DEFAULT_RULE}", f"freeze-{DEFAULT_RULE}")
+#: The rule of every configuration's core runs: the default of the first four sessions
+#: (the full-width and TIMR tiers ran it alone; their runs keep their names).
+BASE_RULE: Rule = "positive"
+CORE_RUNS = ("sgd", f"drop-{BASE_RULE}", f"freeze-{BASE_RULE}")
+#: The current default's freeze runs where it is not the base rule (they replay its drop
+#: runs, so they go last).
+DEFAULT_FREEZE = () if DEFAULT_RULE == BASE_RULE else (f"freeze-{DEFAULT_RULE}",)
 #: The main configurations' first pass: the core runs, the literal rule and the ablation.
 MAIN_RUNS = tuple(dict.fromkeys((*CORE_RUNS, "drop-thesis", "drop-none")))
 #: Their second pass, after every configuration's first pass: the other rule variants.
-EXTRA_RUNS = tuple(r for r in ABLATION if r not in MAIN_RUNS)
+EXTRA_RUNS = tuple(r for r in (*ABLATION, *DEFAULT_FREEZE) if r not in MAIN_RUNS)
 #: ResNet-50's second pass: every rule variant but the core runs' (its first pass).
-R50_EXTRA_RUNS = tuple(r for r in ABLATION if r not in CORE_RUNS)
+R50_EXTRA_RUNS = tuple(r for r in (*ABLATION, *DEFAULT_FREEZE) if r not in CORE_RUNS)
 MNIST: dict[str, Any] = dict(epochs=60, warmup=5)  # thesis: 60 epochs, 5 warm-up, fixed lr
 ANIMAL: dict[str, Any] = dict(
     epochs=60, warmup=10, lr_steps=(20,)
@@ -568,17 +574,20 @@ def plot(out: Path, config: Config, rule: str) -> Path | None:
     import matplotlib.pyplot as plt
 
     fig, axes = plt.subplots(1, 4, figsize=(17, 3.8))
+    # one colour per rule; the main rule's freeze run blue, other freeze runs dashed
     colours = {"sgd": "tab:red", f"freeze-{rule}": "tab:blue", f"drop-{rule}": "tab:green",
                "drop-thesis": "tab:orange", "drop-raw": "tab:purple", "drop-none": "k",
-               "drop-lead": "tab:olive", "drop-settled": "tab:cyan",
+               "drop-lead": "tab:olive", "drop-settled": "tab:cyan", "drop-positive": "tab:gray",
                "drop-steady": "tab:pink", "drop-confirmed": "tab:brown"}  # fmt: skip
     for run, res in runs.items():
-        colour = colours.get(run, "tab:gray")
+        other_freeze = run.startswith("freeze-") and run not in colours
+        colour = colours.get("drop-" + run[7:] if other_freeze else run, "tab:gray")
+        style = "--" if other_freeze else "-"
         log = res["log"]
         ep = [e["epoch"] for e in log]
-        axes[0].plot(ep, [e["forward_macs"] / 1e6 for e in log], "-", color=colour, label=run)
-        axes[1].plot(ep, [e["forward_params"] / 1e3 for e in log], "-", color=colour, label=run)
-        axes[2].plot(ep, [e["cpu_seconds"] for e in log], "-", color=colour, label=run)
+        axes[0].plot(ep, [e["forward_macs"] / 1e6 for e in log], style, color=colour, label=run)
+        axes[1].plot(ep, [e["forward_params"] / 1e3 for e in log], style, color=colour, label=run)
+        axes[2].plot(ep, [e["cpu_seconds"] for e in log], style, color=colour, label=run)
         if run.startswith("drop"):
             built = [(e["epoch"], e["cpu_seconds"]) for e in log if e["cache_seconds"] > 0]
             if built:
@@ -636,14 +645,20 @@ def headline(name: str, summary: Sequence[dict[str, Any]]) -> str:
 
 
 def report(out: Path, configs: Sequence[Config], rule: str) -> str:
-    main, summary = main_table(out, configs, rule)
-    parts = [f"## Drop / freeze with rule `{rule}` (T: process CPU s; A: last epoch)", main]
-    sel = [s for s in summary if s["family"] != "timr" and s["tier"] != "full"]
-    if sel:
-        parts.append(headline("VGG + ResNet (sized-down widths)", sel))
+    """The main table for ``rule`` and, where it differs, for :data:`BASE_RULE` (the rule
+    every tier ran); the ablation; the cache tables likewise; the schedules."""
+    rules = tuple(dict.fromkeys((rule, BASE_RULE)))
+    parts = []
+    for r in rules:
+        main, summary = main_table(out, configs, r)
+        parts += [f"## Drop / freeze with rule `{r}` (T: process CPU s; A: last epoch)", main]
+        sel = [s for s in summary if s["family"] != "timr" and s["tier"] != "full"]
+        if sel:
+            parts.append(headline("VGG + ResNet (sized-down widths)", sel))
     parts += ["## Median-rule ablation (same SGD runs)", ablation_table(out, configs)]
-    parts += ["## Feature cache (drop) vs the frozen forward it replaces (freeze)",
-              cache_table(out, configs, rule)]  # fmt: skip
+    for r in rules:
+        parts += [f"## Feature cache (drop) vs the frozen forward it replaces (freeze), `{r}`",
+                  cache_table(out, configs, r)]  # fmt: skip
     parts += ["## Schedules (unit dropped at the end of epoch)", schedules(out, configs)]
     return "\n\n".join(parts)
 

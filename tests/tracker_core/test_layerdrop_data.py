@@ -236,8 +236,14 @@ def test_bench_r50_ablation_and_main_tier_mean(tmp_path: Path) -> None:
     the `main` tier alone once another tier is in it."""
     b: Any = _bench_module()
     r50 = [c for c in b.PROTOCOL if c.tier == "r50"]
-    assert len(r50) == 2 and all(set(c.all_runs) == {"sgd", "freeze-" + b.DEFAULT_RULE,
-                                                   *b.ABLATION} for c in r50)  # fmt: skip
+    assert b.BASE_RULE == "positive" and b.DEFAULT_FREEZE == ("freeze-" + b.DEFAULT_RULE,)
+    assert len(r50) == 2 and all(set(c.all_runs) == {"sgd", "freeze-positive",
+                                                   *b.DEFAULT_FREEZE, *b.ABLATION}
+                                 for c in r50)  # fmt: skip
+    for c in b.PROTOCOL:  # the default's freeze runs replay its drop runs: after them
+        if c.tier in ("main", "r50"):
+            runs = list(c.all_runs)
+            assert runs.index(b.DEFAULT_FREEZE[0]) > runs.index("drop-" + b.DEFAULT_RULE)
     main = next(c for c in b.PROTOCOL if c.tier == "main")
     for config, (t_sgd, t_none) in ((main, (10.0, 4.0)), (r50[0], (20.0, 12.0))):
         for seed in (0, 1):

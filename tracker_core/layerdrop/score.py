@@ -80,9 +80,10 @@ NO_MEDIAN_TEST: frozenset[Rule] = frozenset({"positive", "settled", "steady", "c
 #: ``steady`` / ``confirmed``: the consecutive scored epochs a unit must lead the positive run.
 CONFIRM_EPOCHS = 2
 #: The rule ``timr fasttrain`` and the benchmark use unless told otherwise: picked by the
-#: 3-seed benchmark (docs/results.md, "Fast training by layer dropping": the largest mean
-#: ΔT with a mean accuracy loss within 1.5 points).
-DEFAULT_RULE: Rule = "positive"
+#: 3-seed benchmark (docs/results.md, "Fast training by layer dropping": the one rule with
+#: a mean ΔT >= 60 % at a mean accuracy loss within 1.5 points over the 8 VGG/ResNet
+#: configurations; ``positive`` until the fifth session).
+DEFAULT_RULE: Rule = "steady"
 
 
 def layer_score(sum_grad: Iterable[torch.Tensor], sum_abs_grad: Iterable[torch.Tensor]) -> float:
