@@ -82,7 +82,7 @@ class Config:
         return f"{self.model}_{self.data}_w{w}_n{self.max_train}_e{self.epochs}-{self.warmup}{lr}"
 
 
-#: The rule of every configuration's core runs: the default of the first four sessions
+#: The rule of every configuration's core runs: the default of the first three sessions
 #: (the full-width and TIMR tiers ran it alone; their runs keep their names).
 BASE_RULE: Rule = "positive"
 CORE_RUNS = ("sgd", f"drop-{BASE_RULE}", f"freeze-{BASE_RULE}")

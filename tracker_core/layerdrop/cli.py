@@ -41,7 +41,13 @@ def add_parser(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None
     p.add_argument("--model", choices=MODELS, required=True)
     p.add_argument("--data", choices=DATASETS, required=True)
     p.add_argument("--strategy", choices=STRATEGIES, default="drop")
-    p.add_argument("--rule", choices=RULES, default=DEFAULT_RULE, help="median-rule variant")
+    p.add_argument(
+        "--rule",
+        choices=RULES,
+        default=DEFAULT_RULE,
+        help=f"drop rule (median-rule variant; default {DEFAULT_RULE}: ΔT >= 60 %% at <= 1.5 "
+        "points in the 3-seed benchmark, docs/results.md)",
+    )
     p.add_argument("--epochs", type=int, default=12, help="total, warm-up included")
     p.add_argument("--warmup", type=int, default=2, help="e1: epochs before any drop")
     p.add_argument("--lr", type=float, default=None, help="default: per model")

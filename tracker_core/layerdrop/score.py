@@ -82,7 +82,7 @@ CONFIRM_EPOCHS = 2
 #: The rule ``timr fasttrain`` and the benchmark use unless told otherwise: picked by the
 #: 3-seed benchmark (docs/results.md, "Fast training by layer dropping": the one rule with
 #: a mean ΔT >= 60 % at a mean accuracy loss within 1.5 points over the 8 VGG/ResNet
-#: configurations; ``positive`` until the fifth session).
+#: configurations; ``positive`` until the fourth benchmark session of issue 15).
 DEFAULT_RULE: Rule = "steady"
 
 
