@@ -65,7 +65,7 @@ import sys
 import tempfile
 import time
 import zipfile
-from collections.abc import Iterator
+from collections.abc import Iterator, Mapping
 from contextlib import contextmanager, suppress
 from pathlib import Path
 from typing import Any
@@ -199,7 +199,7 @@ class Api:
             time.sleep(POLL)
 
 
-def first_wrong(track: dict[int, list[float]], gt: np.ndarray, frames: list[int]) -> int | None:
+def first_wrong(track: Mapping[int, Any], gt: np.ndarray, frames: list[int]) -> int | None:
     for f in frames:
         box = track.get(f)
         if box is None or iou(box, gt[f]) < IOU_OK:
@@ -332,7 +332,9 @@ def _replayed_track(
     (``app.annotation.manager.merged``, the same functions)."""
     from app.annotation.merge import PassBox, bridge_untrusted, merge_passes
 
-    keys = {int(f): tuple(float(v) for v in b) for f, b in state["keyframes"].items()}
+    keys: dict[int, Any] = {
+        int(f): tuple(float(v) for v in b) for f, b in state["keyframes"].items()
+    }
     boxes: dict[int, Any] = {}
     for seg in state["segments"]:
         a, b = seg["start_frame"], seg["end_frame"]
@@ -374,7 +376,7 @@ def replay(dump: Path, roots: list[Path], threshold: float = 0.5) -> dict[str, A
         frames = valid_gt(gt)
         merge = d.get("workflow", {}).get("merge", "crossfade")
         used = bool(d.get("workflow", {}).get("fallback", False))
-        row = {"states": 0, "reproduced": 0, "differ": 0, "first_differ": None}
+        row: dict[str, Any] = {"states": 0, "reproduced": 0, "differ": 0, "first_differ": None}
         row |= {"changed": 0, "broken": 0, "fixed": 0}
         for i, st in enumerate(d["states"]):
             tracks = {
@@ -521,24 +523,24 @@ def annotate(
                         api.wait_segments(vid)
             else:
                 dumper = Dump(api, vid) if dump is not None else None
+                dump_path = None if dump is None else dump / f"{seq.name}_{workflow}_s{seed}.json"
                 while True:
                     f, unfinished = watch_segments(api, vid, gt, frames, lookahead)
                     tracked -= unfinished  # passes cut short by the correction
-                    if dumper is not None:
+                    if dumper is not None and dump_path is not None:
                         dumper.state(f)
+                        dumper.save(dump_path)  # after every state: a stopped run keeps them
                     if f is None:
                         break
                     keyframe(f, [float(v) for v in gt[f]], wait=False)
                     corrections += 1
         track = api.track(vid)
         wrong = wrong_frames(track, gt, frames)
-        if dumper is not None and dump is not None:
-            dumper.save(dump / f"{seq.name}_{workflow}_s{seed}.json")
     finally:
         with suppress(RuntimeError):
             api.call("DELETE", f"/api/videos/{vid}")
     seconds = time.perf_counter() - t0
-    out = {
+    out: dict[str, Any] = {
         "seed": seed,
         "corrections": corrections,
         "corrections_per_100": round(100.0 * corrections / len(frames), 3),
