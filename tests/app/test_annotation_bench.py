@@ -73,3 +73,44 @@ def test_annotator_end_to_end_against_a_real_server(tmp_path):
     assert wfs["forward"]["frames_tracked"] >= len(gt)
     # the server cleaned up after each sequence: nothing is left behind to interfere
     assert body["commit"] is None or len(body["commit"]) == 40
+
+
+def test_dump_and_replay_reproduce_every_state(tmp_path):
+    # --dump records what the annotator saw; --replay recomputes each state's track with
+    # the server's merge functions and must find the same first wrong frame in each.
+    bench = _bench()
+    root = tmp_path / "seqs"
+    gt = _otb_folder(root, "Synth", 16, seed=7)
+    # from frame 8 on the "ground truth" is somewhere else (a box width to the side, inside
+    # the 160 px picture): the tracker follows the target, so frame 8 needs a correction
+    gt[8:, 0] += np.where(gt[8:, 0] + gt[8:, 2] / 2 > 80, -1, 1) * gt[8:, 2]
+    assert (gt[:, 0] >= 0).all() and (gt[:, 0] + gt[:, 2] <= 160).all()
+    lines = [",".join(f"{v + (1 if k < 2 else 0):.3f}" for k, v in enumerate(row)) for row in gt]
+    (root / "Synth" / "groundtruth_rect.txt").write_text("\n".join(lines) + "\n")
+    dump = tmp_path / "dump"
+    rc = bench.main(
+        [
+            "--root", str(root),
+            "--workflows", "segments",
+            "--fast-tracker",
+            "--json", str(tmp_path / "effort.json"),
+            "--dump", str(dump),
+            "--dump-lookahead", "3",
+            "--fallback", "off",
+        ]
+    )  # fmt: skip
+    assert rc == 0
+    run = json.loads((tmp_path / "effort.json").read_text())["workflows"]["segments+fb0"]
+    corrections = run["sequences"]["Synth"]["runs"][0]["corrections"]
+    saved = json.loads((dump / "Synth_segments_s0.json").read_text())
+    assert saved["workflow"]["fallback"] is False
+    # one state per correction after the first box, and the last one all right
+    assert corrections >= 2 and len(saved["states"]) == corrections
+    assert saved["states"][-1]["first_wrong"] is None
+    assert all(0 <= s["first_wrong"] < len(gt) for s in saved["states"][:-1])
+    rc = bench.main(
+        ["--root", str(root), "--replay", str(dump), "--json", str(tmp_path / "replay.json")]
+    )
+    assert rc == 0
+    row = json.loads((tmp_path / "replay.json").read_text())["Synth_segments_s0"]
+    assert row["states"] == row["reproduced"] == corrections
