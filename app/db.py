@@ -179,7 +179,7 @@ CREATE TABLE IF NOT EXISTS annotation_workflows (
     method TEXT NOT NULL DEFAULT 'track' CHECK (method IN ('track', 'interpolate')),
     merge TEXT NOT NULL DEFAULT 'crossfade',
     learn_keyframes INTEGER NOT NULL,
-    fallback INTEGER NOT NULL DEFAULT 1
+    fallback INTEGER NOT NULL DEFAULT 0
 );
 -- the user keyframes a TIMR run learns from besides its start (a JSON list of [frame, x, y,
 -- w, h]), chosen when it is queued so that a resume learns the same ones
@@ -214,9 +214,11 @@ XYWH = tuple[float, float, float, float]
 #: fewer corrections in bench/annotation_effort.py (segments, seed 0; docs/results.md).
 LEARN_KEYFRAMES = 4
 MAX_LEARN_KEYFRAMES = 16
-#: New workflows interpolate a segment's frames where no pass is to be trusted
-#: (:func:`app.annotation.merge.bridge_untrusted`; docs/results.md, issue 14).
-FALLBACK = True
+#: Whether new workflows interpolate a segment's frames where no pass is to be trusted
+#: (:func:`app.annotation.merge.bridge_untrusted`). Off: it saved no correction on
+#: data/train and cost some on data/eval (bench/annotation_effort.py; docs/results.md,
+#: issue 14, fifth session).
+FALLBACK = False
 
 
 @dataclass(frozen=True, slots=True)
@@ -406,7 +408,7 @@ class Store(AnnotationStoreMixin):
                     "ALTER TABLE annotation_workflows ADD COLUMN learn_keyframes INTEGER NOT NULL "
                     f"DEFAULT {LEARN_KEYFRAMES}"
                 )
-            if "fallback" not in cols:  # older workflows keep the track they had
+            if "fallback" not in cols:  # a database from before the column
                 self._conn.execute(
                     "ALTER TABLE annotation_workflows ADD COLUMN fallback INTEGER NOT NULL "
                     "DEFAULT 0"

@@ -46,8 +46,8 @@ Interpolation (CVAT's): x, y, w, h linear between the two keyframes; after the l
 keyframe the box stays (there is nothing to interpolate towards); before the first one
 there is no box.
 
-**The fallback** (:func:`bridge_untrusted`, on by default: ``PUT .../workflow
-{"fallback": false}`` switches it off): inside a segment with a keyframe at both ends, a
+**The fallback** (:func:`bridge_untrusted`, off by default: ``PUT .../workflow
+{"fallback": true}`` switches it on): inside a segment with a keyframe at both ends, a
 stretch of frames where no pass is to be trusted is interpolated instead (``interpolated``),
 between the boxes that bound it: the last trusted frame before the stretch (or keyframe
 ``a``) and the first after it (or keyframe ``b``). A pass box is *doubtful* when the
@@ -58,6 +58,13 @@ Bolt2 above). Where the target is hidden (an occlusion), both trackers lose it a
 so, and the straight line between the views before and after is the better guess. The
 head (before the first keyframe) and the tail (after the last) have nothing to interpolate
 towards and are left as they are.
+
+Why it is off by default (``bench/annotation_effort.py --dump/--replay``, docs/results.md):
+the benchmark's annotator corrects the first wrong frame, so the segments it leaves
+behind hold frames it has seen right, and a fallback there can only keep them or break
+them. On data/train it changed no correction; on data/eval it broke single frames that
+both passes had re-detected with a confident, right box (DragonBaby, Couple, Bird1). It is
+for the annotator who puts keyframes on both sides of an occlusion.
 """
 
 from __future__ import annotations

@@ -66,7 +66,9 @@ def test_hidden_frames_are_interpolated_and_the_switch_turns_it_off(tmp_path, cl
     with running_app(tmp_path) as client:
         vid = upload(client, data).json()["id"]
         wf = client.put(f"/api/videos/{vid}/workflow", json={"seed": 0}).json()
-        assert wf["fallback"] is FALLBACK is True
+        assert wf["fallback"] is FALLBACK is False  # off by default
+        wf = client.put(f"/api/videos/{vid}/workflow", json={"fallback": True}).json()
+        assert wf["fallback"] is True
         for f in (a, b):
             box = [float(v) for v in gt[f]]
             client.post(f"/api/videos/{vid}/keyframes", json={"frame": f, "box": box})
