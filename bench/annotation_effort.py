@@ -360,9 +360,10 @@ def replay(dump: Path, roots: list[Path], threshold: float = 0.5) -> dict[str, A
     of the passes and keyframes, so where both give the same first wrong frame in every
     state the annotator makes the same corrections, the passes are the same, and a run
     with the other setting would count exactly the same corrections. Per dump: the states,
-    those whose first wrong frame differs (the first one: where the runs would part), and
-    the frames with ground truth the fallback changes, breaks (IoU >= 0.5 -> < 0.5) and
-    fixes."""
+    those whose first wrong frame differs (the first one: where the runs would part; with
+    the fallback on it is earlier: the fallback broke a frame the annotator must correct,
+    or later: it fixed one), and the frames with ground truth the fallback changes, breaks
+    (IoU >= 0.5 -> < 0.5) and fixes."""
     gts = {
         s.name: np.asarray(s.groundtruth, dtype=np.float64)
         for root in roots
@@ -377,6 +378,7 @@ def replay(dump: Path, roots: list[Path], threshold: float = 0.5) -> dict[str, A
         merge = d.get("workflow", {}).get("merge", "crossfade")
         used = bool(d.get("workflow", {}).get("fallback", False))
         row: dict[str, Any] = {"states": 0, "reproduced": 0, "differ": 0, "first_differ": None}
+        row |= {"on_earlier": 0, "on_later": 0}
         row |= {"changed": 0, "broken": 0, "fixed": 0}
         for i, st in enumerate(d["states"]):
             tracks = {
@@ -387,6 +389,8 @@ def replay(dump: Path, roots: list[Path], threshold: float = 0.5) -> dict[str, A
             row["reproduced"] += wrong[used] == st["first_wrong"]
             if wrong[False] != wrong[True]:
                 row["differ"] += 1
+                at = {fb: len(gt) if w is None else w for fb, w in wrong.items()}  # None: none
+                row["on_earlier" if at[True] < at[False] else "on_later"] += 1
                 if row["first_differ"] is None:
                     row["first_differ"] = i
             for f in frames:
