@@ -342,7 +342,7 @@ class TIMRTracker:
                     transform_features=data.transform_features.half(),
                     transform_labels=data.transform_labels,
                     positives=data.positives.half(),
-                    negatives=data.negatives.half(),
+                    negatives=data.negatives[: p.init_memory_negatives].half(),
                 )
             )
         frames = self._memories.long.frames()
