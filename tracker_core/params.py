@@ -42,10 +42,9 @@ class TrackerParams:
     # first frame, which counts) instead of the last box's. A box that collapsed onto a part
     # of the target (data/train Jogging.2: 5x15 for a 33x120 runner) or grew onto a
     # passer-by fails with a size no candidate can leave: +-5 % per frame. 0: py-MDNet.
-    # 0.5 is one of the three round-5 defaults (with init_wide_negatives and
-    # frame_hard_negatives): together, data/train validation targets 0.600 +- 0.021
-    # against 0.570 +- 0.033 without, data/eval 0.563 +- 0.015 against 0.551 +- 0.013
-    # (3 seeds, docs/results.md, round 5).
+    # 0.5 with init_wide_negatives 1000 (the round-5 defaults): data/train validation
+    # targets 0.629 +- 0.025 against 0.570 +- 0.033 without (ahead on every seed),
+    # data/eval 0.568 +- 0.015 against 0.551 +- 0.013 (3 seeds, docs/results.md, round 5).
     candidate_size_anchor: float = 0.5
     # --- candidate proposals before refining (ours, issue 12; 0 = the thesis: refine from
     # the last box; 4 held-out data/train sequences, full length, random-head lite0
@@ -75,7 +74,7 @@ class TrackerParams:
     # Jogging, a passer-by) is first seen as a negative when it is already beside the
     # target. Shuffled in with the near ones (the memories keep a share of each). Given
     # boxes of later frames (learn_keyframes) draw the same share. 0: py-MDNet's near
-    # half only; 1000 is a round-5 default (see candidate_size_anchor).
+    # half only; 1000 is a round-5 default (with candidate_size_anchor, which see).
     init_wide_negatives: int = 1000
     init_wide_negative_trans: float = 3.0
     init_wide_region_px: int = 640
@@ -88,11 +87,12 @@ class TrackerParams:
     # ours (issue 12 round 4): of the frame's negatives, up to this many are the most
     # target-like (Confidence-Net score) of ``frame_negative_pool`` drawn ones, the rest
     # random: a person beside the target enters the memories as a negative while the two
-    # are apart. 0: py-MDNet, all random. Alone (round 4) 10 scored 0.609 +- 0.026 on the
-    # data/train validation targets against 0.591 +- 0.006 (all of it on Human3) and 0.547
-    # +- 0.016 on data/eval against 0.551 +- 0.016, for ~2.5 ms a frame more; with the two
-    # other round-5 defaults it is one of them (see candidate_size_anchor).
-    frame_hard_negatives: int = 10
+    # are apart. 0 (py-MDNet, all random) stays the default: 10 scored 0.609 +- 0.026 on
+    # the data/train validation targets against 0.591 +- 0.006 (all of it on Human3) and
+    # 0.547 +- 0.016 on data/eval against 0.551 +- 0.016, for ~2.5 ms a frame more
+    # (round 4); added to the round-5 defaults, 0.600 +- 0.021 on validation against
+    # 0.629 +- 0.025 without it, and tracking at 32 instead of 47 fps (docs/results.md).
+    frame_hard_negatives: int = 0
     frame_negative_pool: int = 64
     positive_iou: float = 0.7  # SPEC: positives IoU >= 0.7
     negative_iou: float = 0.3  # SPEC: negatives IoU <= 0.3
