@@ -99,6 +99,17 @@ def wait_for(client: TestClient, run_id: str, statuses: set[str], timeout: float
         time.sleep(0.05)
 
 
+def wait_idle(client: TestClient, video_id: str, timeout: float = 300.0) -> dict:
+    """The video's segments once no re-track is queued or running (generous: a loaded machine)."""
+    deadline = time.monotonic() + timeout
+    while True:
+        body = client.get(f"/api/videos/{video_id}/segments").json()
+        if not body["busy"]:
+            return body
+        assert time.monotonic() < deadline, body
+        time.sleep(0.05)
+
+
 def wait_for_frames(client: TestClient, run_id: str, n: int, timeout: float = 60.0) -> dict:
     deadline = time.monotonic() + timeout
     while True:

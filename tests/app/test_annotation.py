@@ -12,7 +12,7 @@ import httpx
 import numpy as np
 import pytest
 
-from tests.app.helpers import app_settings, running_app, serve, synthetic, upload
+from tests.app.helpers import app_settings, running_app, serve, synthetic, upload, wait_idle
 from tracker_core.synthetic import write_video
 
 N = 30
@@ -28,16 +28,6 @@ def clip(tmp_path_factory):
 
 def _gt(gt, f) -> list[float]:
     return [float(v) for v in gt[f]]
-
-
-def wait_idle(client, video_id: str, timeout: float = 300.0) -> dict:  # a loaded machine
-    deadline = time.monotonic() + timeout
-    while True:
-        body = client.get(f"/api/videos/{video_id}/segments").json()
-        if not body["busy"]:
-            return body
-        assert time.monotonic() < deadline, body
-        time.sleep(0.05)
 
 
 def _csv_rows(client, video_id: str) -> dict[int, str]:

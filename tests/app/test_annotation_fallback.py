@@ -7,14 +7,13 @@ from __future__ import annotations
 
 import json
 import sqlite3
-import time
 
 import numpy as np
 import pytest
 
 from app.annotation.merge import PassBox, doubtful
 from app.db import FALLBACK, Store
-from tests.app.helpers import running_app, synthetic, upload
+from tests.app.helpers import running_app, synthetic, upload, wait_idle
 from tracker_core.synthetic import write_video
 
 N = 30
@@ -29,16 +28,6 @@ def clip(tmp_path_factory):
     path = tmp_path_factory.mktemp("clip") / "hidden.mp4"
     write_video(frames, path, fps=25.0)
     return path.read_bytes(), seq.groundtruth
-
-
-def _wait_idle(client, video_id: str, timeout: float = 300.0) -> dict:
-    deadline = time.monotonic() + timeout
-    while True:
-        body = client.get(f"/api/videos/{video_id}/segments").json()
-        if not body["busy"]:
-            return body
-        assert time.monotonic() < deadline, body
-        time.sleep(0.05)
 
 
 def _passes(client, run_id: str) -> dict[int, PassBox]:
@@ -72,7 +61,7 @@ def test_hidden_frames_are_interpolated_and_the_switch_turns_it_off(tmp_path, cl
         for f in (a, b):
             box = [float(v) for v in gt[f]]
             client.post(f"/api/videos/{vid}/keyframes", json={"frame": f, "box": box})
-        seg = next(s for s in _wait_idle(client, vid)["segments"] if s["start_frame"] == a)
+        seg = next(s for s in wait_idle(client, vid)["segments"] if s["start_frame"] == a)
         fwd, bwd = _passes(client, seg["forward_run"]), _passes(client, seg["backward_run"])
         untrusted = [f for f in range(a + 1, b) if doubtful(fwd[f], 0.5) and doubtful(bwd[f], 0.5)]
         assert untrusted == list(HIDDEN), untrusted  # the grey frames, and only they

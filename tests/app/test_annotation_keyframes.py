@@ -6,13 +6,12 @@ from __future__ import annotations
 
 import json
 import sqlite3
-import time
 
 import pytest
 
 from app.db import LEARN_KEYFRAMES, AnnotationRecord, Store
 from app.runs_service import nearest_keyframes
-from tests.app.helpers import running_app, synthetic, upload, wait_for
+from tests.app.helpers import running_app, synthetic, upload, wait_for, wait_idle
 from tests.app.test_recording import event_texts, read_store
 from tracker_core.synthetic import write_video
 
@@ -30,13 +29,6 @@ def clip(tmp_path_factory):
 
 def _gt(gt, f) -> list[float]:
     return [round(float(v), 3) for v in gt[f]]
-
-
-def wait_idle(client, video_id: str, timeout: float = 300.0) -> None:
-    deadline = time.monotonic() + timeout
-    while client.get(f"/api/videos/{video_id}/segments").json()["busy"]:
-        assert time.monotonic() < deadline
-        time.sleep(0.05)
 
 
 def _header(client, run_id: str) -> dict:
