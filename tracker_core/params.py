@@ -142,6 +142,19 @@ class TrackerParams:
     momentum: float = 0.9
     weight_decay: float = 0.0005
     grad_clip: float = 10.0  # py-MDNet
+    # --- bounding-box regression (ours, issue 12 round 6; MDNet's, tracker_core.regression)
+    # >0: a ridge regression from a box's cell features to the target's offsets (centre
+    # shift, log width and height ratios) is fitted on this many samples around the first
+    # frame's box (IoU >= 0.6, widths and heights jittered on their own) and applied to
+    # every accepted frame's box. The refinement keeps the first box's aspect ratio and
+    # moves in 3 % steps; the regression can change both. 0: off (the thesis).
+    bbox_regression_samples: int = 0
+    bbox_regression_alpha: float = 1000.0  # ridge weight (py-MDNet: 1000)
+    bbox_regression_max_offset: float = 0.5  # per-component clip of a predicted offset
+    # False (py-MDNet): the regressed box is the frame's result (``FrameTrace.box``) but the
+    # next frame searches from the refined one (``FrameTrace.tracked_box``); True: from the
+    # regressed one, so its aspect ratio carries on.
+    bbox_regression_feedback: bool = False
     # --- shared features (ours: see tracker_core.patches)
     cell_stride: float = BOX_CELL_STRIDE  # conv3 cells on the box edges (patches.py)
     # room (x stride input px) for the box to move within a frame, around what the frame's
@@ -169,6 +182,8 @@ class TrackerParams:
             raise ValueError("candidate_size_anchor must be in [0, 1]")
         if self.init_wide_negatives < 0:
             raise ValueError("init_wide_negatives must be >= 0")
+        if self.bbox_regression_samples < 0 or self.bbox_regression_alpha <= 0:
+            raise ValueError("bbox_regression_samples must be >= 0 and its alpha > 0")
         if self.frame_hard_negatives < 0:
             raise ValueError("frame_hard_negatives must be >= 0")
         if self.frame_negative_pool < self.frame_negatives:

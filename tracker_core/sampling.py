@@ -49,14 +49,22 @@ def gaussian_samples(
 
 
 def uniform_samples(
-    rng: np.random.Generator, box: np.ndarray, n: int, trans: float, scale: float
+    rng: np.random.Generator,
+    box: np.ndarray,
+    n: int,
+    trans: float,
+    scale: float,
+    aspect: float = 1.0,
 ) -> np.ndarray:
-    """py-MDNet's 'uniform' sampler: (n, 4) cxcywh around ``box``."""
+    """py-MDNet's 'uniform' sampler: (n, 4) cxcywh around ``box``; ``aspect`` > 1 also
+    scales width and height on their own, each by ``aspect ** U(-1, 1)``."""
     b = np.asarray(box, dtype=np.float64).reshape(4)
     out = np.tile(b, (n, 1))
     mean_size = b[2:].mean()
     out[:, :2] += trans * mean_size * rng.uniform(-1, 1, (n, 2))
     out[:, 2:] *= scale ** rng.uniform(-1, 1, (n, 1))
+    if aspect != 1.0:  # no draw otherwise: the other samplers' streams stay as they were
+        out[:, 2:] *= aspect ** rng.uniform(-1, 1, (n, 2))
     out[:, 2:] = np.maximum(out[:, 2:], MIN_SIZE)
     return out
 
@@ -71,18 +79,21 @@ def iou_filtered(
     trans: float,
     scale: float,
     max_rounds: int = 20,
+    aspect: float = 1.0,
 ) -> np.ndarray:
     """Up to ``n`` samples with ``iou_min <= IoU(sample, box) <= iou_max``.
 
     Draws in rounds of ``2n`` and stops after ``max_rounds``: near the frame's corner cases
     (huge boxes, tight ranges) it may return fewer than ``n`` rather than loop forever.
     """
-    sampler = gaussian_samples if kind == "gaussian" else uniform_samples
     ref = np.asarray(box, dtype=np.float64).reshape(1, 4)
     kept: list[np.ndarray] = []
     count = 0
     for _ in range(max_rounds):
-        cand = sampler(rng, box, max(2 * n, 16), trans, scale)
+        if kind == "gaussian":
+            cand = gaussian_samples(rng, box, max(2 * n, 16), trans, scale)
+        else:
+            cand = uniform_samples(rng, box, max(2 * n, 16), trans, scale, aspect)
         iou = iou_cxcywh(cand, ref)
         good = cand[(iou >= iou_min) & (iou <= iou_max)]
         kept.append(good)
@@ -110,6 +121,14 @@ def negative_samples(
 ) -> np.ndarray:
     """MDNet negatives: uniform (trans 1, scale 1.6 at the first frame), IoU <= ``iou_max``."""
     return iou_filtered(rng, box, n, 0.0, iou_max, "uniform", trans, scale)
+
+
+def regression_samples(
+    rng: np.random.Generator, box: np.ndarray, n: int, iou_min: float = 0.6
+) -> np.ndarray:
+    """MDNet's box-regression samples: uniform (trans 0.3, scale 1.6, aspect 1.1),
+    IoU >= ``iou_min``."""
+    return iou_filtered(rng, box, n, iou_min, 1.0, "uniform", 0.3, 1.6, aspect=1.1)
 
 
 def grid_samples(

@@ -139,7 +139,7 @@ class FrameTrace:
     """Everything the tracker did on one frame."""
 
     index: int  # frame index in the source
-    start_box: np.ndarray  # (4,) cxcywh, the previous frame's result
+    start_box: np.ndarray  # (4,) cxcywh, the previous frame's result (its tracked_box if any)
     iterations: tuple[IterationTrace, ...]
     box: np.ndarray  # (4,) cxcywh final estimate
     confidence: float  # final Confidence-Net score
@@ -153,6 +153,10 @@ class FrameTrace:
     # the loop ran max_iter steps without a stop and the frame kept the box it started
     # from (TrackerParams.unconverged_fallback)
     unconverged: bool = False
+    # where the next frame's search starts, when that is not ``box``: the refined box, of
+    # which ``box`` is the regression (TrackerParams.bbox_regression_samples, without
+    # feedback); None: the next frame starts from ``box``
+    tracked_box: np.ndarray | None = None
 
     @property
     def n_iterations(self) -> int:
@@ -175,6 +179,7 @@ class FrameTrace:
             "timings": dataclasses.asdict(self.timings),
             "proposals": None if self.proposals is None else self.proposals.to_json(),
             "unconverged": self.unconverged,
+            "tracked_box": None if self.tracked_box is None else self.tracked_box.tolist(),
         }
 
     @classmethod
@@ -195,6 +200,7 @@ class FrameTrace:
             if d.get("proposals") is None
             else RedetectionTrace.from_json(d["proposals"]),
             unconverged=bool(d.get("unconverged", False)),
+            tracked_box=None if d.get("tracked_box") is None else _f64(d["tracked_box"]),
         )
 
 

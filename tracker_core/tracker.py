@@ -47,7 +47,7 @@ import torch
 import torch.nn.functional as F
 
 from tracker_core import actions as act
-from tracker_core import sampling
+from tracker_core import regression, sampling
 from tracker_core.backbones import FeatureMaps
 from tracker_core.boxes import Box, clip_cxcywh
 from tracker_core.memory import FrameSamples, Memories, SampleSet, collect, sample_counts
@@ -137,6 +137,7 @@ class TIMRTracker:
         self._failure_streak = 0  # consecutive failed frames
         # (w, h) of the boxes accepted since the first frame: the target's typical size
         self._sizes: deque[np.ndarray] = deque(maxlen=self.params.long_memory_frames)
+        self._regressor: regression.BoxRegressor | None = None  # bbox_regression_samples
         self._memories = Memories(
             self.params.short_memory_frames,
             self.params.long_memory_frames,
@@ -279,6 +280,7 @@ class TIMRTracker:
             negatives=data.negatives[: p.init_memory_negatives].half(),
         )
         self._memories.push(keep)
+        self._regressor = self._fit_regressor(ff, target)
         self._box = target
         self._failure_streak = 0
         self._sizes.clear()  # a given box sets the size (the app's corrections re-initialise)
@@ -450,9 +452,14 @@ class TIMRTracker:
                 self._trans = p.candidate_trans
         t_redetect = time.perf_counter() - t0 - (ff.seconds - feat_before)
         failed = conf <= p.confidence_threshold
+        result = box
         if not failed:
             self._failure_streak = 0
             self._sizes.append(box[2:].copy())
+            if self._regressor is not None:
+                result = self._regress(ff, box)
+                if p.bbox_regression_feedback:
+                    box = result
         # Lines 20-22: updates.
         reason: UpdateReason | None = None
         if failed:
@@ -476,9 +483,10 @@ class TIMRTracker:
             index=index,
             start_box=start,
             iterations=tuple(iterations),
-            box=box.copy(),
+            box=result.copy(),
             confidence=float(conf),
             failed=failed,
+            tracked_box=None if result is box else box.copy(),
             redetection=redetection,
             update=update,
             proposals=proposals,
@@ -538,6 +546,30 @@ class TIMRTracker:
             _, q = self._score(self._features(ff, box))
             conf = float(q[0])
         return iterations, box, conf, False
+
+    def _fit_regressor(
+        self, ff: _FrameFeatures, target: np.ndarray
+    ) -> regression.BoxRegressor | None:
+        """The box regression of a given box's frame (``bbox_regression_samples``)."""
+        p = self.params
+        if not p.bbox_regression_samples:
+            return None
+        boxes = sampling.regression_samples(self._rng, target, p.bbox_regression_samples)
+        w, h = self._frame_size
+        boxes = clip_cxcywh(boxes, w, h)
+        return regression.fit(
+            self._features(ff, boxes),
+            regression.offsets(boxes, target),
+            p.bbox_regression_alpha,
+            p.bbox_regression_max_offset,
+        )
+
+    def _regress(self, ff: _FrameFeatures, box: np.ndarray) -> np.ndarray:
+        """The regressed ``box`` (a new array), clipped to the frame."""
+        assert self._regressor is not None
+        w, h = self._frame_size
+        out = self._regressor.predict(self._features(ff, box), box[None])
+        return clip_cxcywh(out, w, h)[0]
 
     def _draw_frame_samples(
         self, ff: _FrameFeatures, box: np.ndarray, visited: np.ndarray, index: int

@@ -68,7 +68,7 @@ def render(s: Session) -> None:
 def _draw_run(s: Session, ft: Any) -> None:
     draw, panel = s.scene.draw, s.panel
     if ft is None:
-        for layer in ("final", "steps", "iter_in", "iter_out"):
+        for layer in ("final", "refined", "steps", "iter_in", "iter_out"):
             draw(layer, [], WHITE, 1.0)
         _draw_candidates(s, None)
         with s.quiet():
@@ -76,6 +76,9 @@ def _draw_run(s: Session, ft: Any) -> None:
         panel.probabilities.content = probability_html(None)
         return
     draw("final", [cxcywh_to_xywh(ft.box)], CYAN, 2.0)
+    # the refinement's own result, where box regression moved the final box off it
+    refined = ft.tracked_box
+    draw("refined", [] if refined is None else [cxcywh_to_xywh(refined)], WHITE, 1.0)
     header = None if s.trace is None else s.trace.header
     n = len(ft.iterations)
     k = n - 1 if s.iteration < 0 or s.iteration >= n else s.iteration
@@ -132,6 +135,10 @@ def frame_text(s: Session, ft: Any, gt: XYWH | None, cmp_ft: Any, cmp_box: XYWH 
             + (" · re-detection" if ft.redetection is not None else "")
         )
         lines.append("box " + ", ".join(f"{v:.1f}" for v in box))
+        refined = ft.tracked_box
+        if refined is not None:
+            xywh = cxcywh_to_xywh(refined)
+            lines.append("regressed from refined box " + ", ".join(f"{v:.1f}" for v in xywh))
         if view is not None:
             pairs = zip(view.groups, view.chosen_names, strict=True)
             chosen = ", ".join(f"{g}={a}" for g, a in pairs)

@@ -216,6 +216,7 @@ class TraceRecorder:
         self.complete_frames = 0  # frames inside the first complete_bytes
         self._step = 0
         self._candidates_shown = False
+        self._refined_shown = False
         self._pending = _Pending()
         self._last_flush = time.monotonic()
         self._closed = False
@@ -390,6 +391,12 @@ class TraceRecorder:
             f"{VIDEO}/box",
             _boxes(ft.box[None], color, [f"q={ft.confidence:.2f}"], radius=1.5),
         )
+        if ft.tracked_box is not None:  # the box the regression started from
+            rec.log(f"{VIDEO}/refined", _boxes(ft.tracked_box[None], _GREY, ["refined"], 0.5))
+            self._refined_shown = True
+        elif self._refined_shown:
+            rec.log(f"{VIDEO}/refined", rr.Clear(recursive=False))
+            self._refined_shown = False
         rec.log("confidence/final", rr.Scalars(ft.confidence))
         rec.log("confidence/threshold", rr.Scalars(self.options.confidence_threshold))
         rec.log("iterations", rr.Scalars(ft.n_iterations))

@@ -3,9 +3,11 @@ start-up wiring, without a browser. ``crafted_frames`` is shared with the browse
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import math
 import os
+from types import SimpleNamespace
 
 import numpy as np
 import pytest
@@ -26,6 +28,7 @@ from app.debugger.model import (
     load_groundtruth,
     probability_html,
 )
+from app.debugger.render import frame_text
 from app.settings import Settings, default_viser_port
 from tests.app.helpers import free_port, running_app
 from tracker_core.trace import (
@@ -229,6 +232,16 @@ def test_iteration_view_and_table():
     html = probability_html(view)
     assert "data-iteration='1'" in html and html.count("font-weight:700") == 3 * 2
     assert "0.80" in html and "none" in probability_html(None)
+
+
+def test_frame_text_names_the_refined_box_of_a_regressed_frame():
+    ft = crafted_frames()[2]
+    s = SimpleNamespace(trace=object(), iteration_shown=None)
+    assert "regressed" not in frame_text(s, ft, None, None, None)  # type: ignore[arg-type]
+    refined = ft.box + np.array([2.0, 0.0, 4.0, 0.0])
+    text = frame_text(s, dataclasses.replace(ft, tracked_box=refined), None, None, None)  # type: ignore[arg-type]
+    x, y, w, h = cxcywh_to_xywh_array(refined[None])[0]
+    assert f"regressed from refined box {x:.1f}, {y:.1f}, {w:.1f}, {h:.1f}" in text
 
 
 def test_groundtruth_file(tmp_path):

@@ -394,3 +394,59 @@ def test_wide_first_frame_negatives_come_from_a_wider_region(easy):
     assert near <= 300 and total - near >= 200  # most of the wide ones are covered
     with pytest.raises(ValueError, match="init_wide_negatives"):
         TrackerParams(init_wide_negatives=-1)
+
+
+def test_box_regression_moves_boxes_towards_the_target(easy):
+    """Fitted on the first frame, the regression brings perturbed boxes of a later frame
+    closer to the ground truth (widths and heights perturbed on their own)."""
+    from tracker_core.tracker import _FrameFeatures
+
+    params = dataclasses.replace(FAST, init_iterations=3, bbox_regression_samples=500)
+    tracker = create_tracker("mt", None, 0, params).tracker
+    tracker.initialize(easy.frames[0], Box.from_xywh(*easy.groundtruth[0]))
+    assert tracker._regressor is not None
+    gt = xywh_to_cxcywh(easy.groundtruth)
+    rng = np.random.default_rng(1)
+    before, after = [], []
+    for k in (5, 15, 25):
+        boxes = _perturbed(rng, gt[k], 20)
+        ff = _FrameFeatures(easy.frames[k], gt[k], [])
+        out = np.array([tracker._regress(ff, b) for b in boxes])
+        before.append(iou_cxcywh(boxes, gt[k][None]).mean())
+        after.append(iou_cxcywh(out, gt[k][None]).mean())
+    # measured: 0.77 / 0.76 / 0.74 before, 0.91 / 0.92 / 0.89 after
+    assert np.mean(after) > np.mean(before) + 0.08, (before, after)
+
+
+def _perturbed(rng, box, n):
+    out = np.tile(box, (n, 1)).astype(float)
+    out[:, :2] += rng.normal(0, 0.08 * box[2:].mean(), (n, 2))
+    out[:, 2:] *= 1.15 ** rng.uniform(-1, 1, (n, 2))
+    return out
+
+
+@pytest.mark.parametrize("feedback", [False, True])
+def test_box_regression_reports_the_regressed_box(easy, feedback):
+    """Without feedback the regressed box is the frame's result and the next frame starts
+    from the refined one (``tracked_box``); with it, from the regressed one."""
+    params = dataclasses.replace(
+        FAST, init_iterations=10, bbox_regression_samples=300, bbox_regression_feedback=feedback
+    )
+    setup = create_tracker("mt", None, 0, params)
+    seq = easy.to_sequence()
+    frames = list(track_sequence(setup.tracker, seq, Box.from_xywh(*easy.groundtruth[0]), 0, 8))
+    accepted = [f for f in frames[1:] if not f.failed]
+    assert accepted
+    for prev, cur in zip(frames, frames[1:], strict=False):
+        start = prev.box if prev.tracked_box is None else prev.tracked_box
+        np.testing.assert_array_equal(cur.start_box, start)
+    if feedback:
+        assert all(f.tracked_box is None for f in frames)
+    else:
+        assert all(f.tracked_box is not None for f in accepted)
+        assert any(not np.array_equal(f.tracked_box, f.box) for f in accepted)
+        ft = accepted[0]
+        back = type(ft).from_json(ft.to_json())
+        np.testing.assert_array_equal(back.tracked_box, ft.tracked_box)
+    with pytest.raises(ValueError, match="bbox_regression"):
+        TrackerParams(bbox_regression_samples=-1)
