@@ -138,6 +138,9 @@ class TIMRTracker:
         # (w, h) of the boxes accepted since the first frame: the target's typical size
         self._sizes: deque[np.ndarray] = deque(maxlen=self.params.long_memory_frames)
         self._regressor: regression.BoxRegressor | None = None  # bbox_regression_samples
+        # the regression's samples come from their own stream: without feedback, a run with
+        # the regression tracks exactly as one without (only the reported boxes differ)
+        self._regression_rng = np.random.default_rng((seed, 1))
         self._memories = Memories(
             self.params.short_memory_frames,
             self.params.long_memory_frames,
@@ -554,7 +557,7 @@ class TIMRTracker:
         p = self.params
         if not p.bbox_regression_samples:
             return None
-        boxes = sampling.regression_samples(self._rng, target, p.bbox_regression_samples)
+        boxes = sampling.regression_samples(self._regression_rng, target, p.bbox_regression_samples)
         w, h = self._frame_size
         boxes = clip_cxcywh(boxes, w, h)
         return regression.fit(

@@ -442,7 +442,13 @@ def test_box_regression_reports_the_regressed_box(easy, feedback):
         np.testing.assert_array_equal(cur.start_box, start)
     if feedback:
         assert all(f.tracked_box is None for f in frames)
-    else:
+    else:  # the same tracking as without the regression: only the reported boxes differ
+        plain = create_tracker(
+            "mt", None, 0, dataclasses.replace(params, bbox_regression_samples=0)
+        )
+        seq_box = Box.from_xywh(*easy.groundtruth[0])
+        for f, g in zip(frames, track_sequence(plain.tracker, seq, seq_box, 0, 8), strict=True):
+            np.testing.assert_array_equal(f.box if f.tracked_box is None else f.tracked_box, g.box)
         assert all(f.tracked_box is not None for f in accepted)
         assert any(not np.array_equal(f.tracked_box, f.box) for f in accepted)
         ft = accepted[0]
