@@ -130,6 +130,7 @@ class Timings:
     refine: float = 0.0  # head passes of the refinement loop
     redetect: float = 0.0
     memory: float = 0.0  # drawing and storing samples
+    regress: float = 0.0  # box regression: fitting it (first frame), applying it (later)
     update: float = 0.0  # the frame's own wait for an update (training on this thread, or a join)
     total: float = 0.0
 

@@ -283,7 +283,9 @@ class TIMRTracker:
             negatives=data.negatives[: p.init_memory_negatives].half(),
         )
         self._memories.push(keep)
+        t0, feat_before = time.perf_counter(), ff.seconds
         self._regressor = self._fit_regressor(ff, target)
+        t_regress = time.perf_counter() - t0 - (ff.seconds - feat_before)
         self._box = target
         self._failure_streak = 0
         self._sizes.clear()  # a given box sets the size (the app's corrections re-initialise)
@@ -299,7 +301,13 @@ class TIMRTracker:
             confidence=float(conf[0]),
             failed=False,
             update=update,
-            timings=Timings(features=ff.seconds, memory=t_mem, update=update.seconds, total=total),
+            timings=Timings(
+                features=ff.seconds,
+                memory=t_mem,
+                update=update.seconds,
+                regress=t_regress,
+                total=total,
+            ),
         )
 
     def learn_keyframes(
@@ -456,6 +464,7 @@ class TIMRTracker:
         t_redetect = time.perf_counter() - t0 - (ff.seconds - feat_before)
         failed = conf <= p.confidence_threshold
         result = box
+        t0, feat_before = time.perf_counter(), ff.seconds
         if not failed:
             self._failure_streak = 0
             self._sizes.append(box[2:].copy())
@@ -463,6 +472,7 @@ class TIMRTracker:
                 result = self._regress(ff, box)
                 if p.bbox_regression_feedback:
                     box = result
+        t_regress = time.perf_counter() - t0 - (ff.seconds - feat_before)
         # Lines 20-22: updates.
         reason: UpdateReason | None = None
         if failed:
@@ -501,6 +511,7 @@ class TIMRTracker:
                 redetect=t_redetect,
                 memory=t_mem,
                 update=t_update,
+                regress=t_regress,
                 total=time.perf_counter() - t_start,
             ),
         )
