@@ -147,8 +147,11 @@ class TrackerParams:
     # shift, log width and height ratios) is fitted on this many samples around the first
     # frame's box (IoU >= 0.6, widths and heights jittered on their own) and applied to
     # every accepted frame's box. The refinement keeps the first box's aspect ratio and
-    # moves in 3 % steps; the regression can change both. 0: off (the thesis).
-    bbox_regression_samples: int = 0
+    # moves in 3 % steps; the regression can change both. 0: off (the thesis). 1000 (round
+    # 6): the data/train validation targets, 3 seeds, one thread, the same tracks (the
+    # samples have their own random stream): 0.619 +- 0.026 against 0.603 +- 0.023 without,
+    # ahead on every seed; with feedback 0.594 +- 0.020 (docs/results.md, round 6).
+    bbox_regression_samples: int = 1000
     bbox_regression_alpha: float = 1000.0  # ridge weight (py-MDNet: 1000)
     bbox_regression_max_offset: float = 0.5  # per-component clip of a predicted offset
     # False (py-MDNet): the regressed box is the frame's result (``FrameTrace.box``) but the
