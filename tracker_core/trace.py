@@ -163,6 +163,11 @@ class FrameTrace:
     def n_iterations(self) -> int:
         return len(self.iterations)
 
+    @property
+    def next_start(self) -> np.ndarray:
+        """Where the next frame's search starts: ``tracked_box`` if any, else ``box``."""
+        return self.box if self.tracked_box is None else self.tracked_box
+
     def box_xywh(self) -> tuple[float, float, float, float]:
         cx, cy, w, h = (float(v) for v in self.box)
         return (cx - w / 2, cy - h / 2, w, h)

@@ -75,9 +75,9 @@ def test_backward_run_tracks_down_to_frame_zero(tmp_path):
         frames = _trace(client, run["id"])
         assert [f.index for f in frames] == list(range(last, -1, -1))
         assert frames[0].update is not None and frames[0].update.reason == "first_frame"
-        # Each frame starts from the box of the frame after it.
+        # Each frame starts from the (refined) box of the frame after it.
         for prev, f in zip(frames, frames[1:], strict=False):
-            assert np.allclose(f.start_box, prev.box)
+            assert np.allclose(f.start_box, prev.next_start)
         boxes = client.get(f"/api/runs/{run['id']}/boxes").json()
         assert boxes["start_frame"] == last and len(boxes["boxes"]) == last + 1
         events = client.get(f"/api/runs/{run['id']}/events")

@@ -39,6 +39,11 @@ REPO = Path(__file__).resolve().parents[2]
 N_FRAMES = 8
 REINIT = 4  # the client re-initialises here (as the toolkit does after a failure)
 SEED = 3
+# TraX carries boxes as float32: the server's boxes differ from the in-process run's by
+# ~3e-5 px without box regression. The regression turns that into up to ~5e-3 px (at the
+# 1e-5 px scale its output moves ~40x its input, measured on data/train Dog1), still far
+# below the smallest divergence a different track shows (one refinement step, 3 % of the box).
+TRAX_ATOL = 1e-2
 FAST_ARGS = [
     a
     for f in dataclasses.fields(FAST)
@@ -182,7 +187,7 @@ def test_trax_session_with_polygon_rectangle_reinit_and_memory_images(
     boxes = np.array([b for b, _ in replies])
     # TraX carries single-precision floats
     inits = {0: _polygon_bbox_sent(polygons[0]), REINIT: _sent(seq.groundtruth[REINIT])}
-    np.testing.assert_allclose(boxes, _reference(vot_sequence, inits), atol=1e-3)
+    np.testing.assert_allclose(boxes, _reference(vot_sequence, inits), atol=TRAX_ATOL)
     np.testing.assert_allclose(boxes[0], seq.groundtruth[0], atol=1e-3)  # polygon's bbox
     np.testing.assert_allclose(boxes[REINIT], seq.groundtruth[REINIT], atol=1e-3)
     tracked = [p for i, (_, p) in enumerate(replies) if i not in (0, REINIT)]
@@ -248,7 +253,7 @@ def test_the_vot_toolkit_runs_the_readme_stanza(vot_sequence: Path, tmp_path: Pa
     polygons = np.loadtxt(vot_sequence / "groundtruth.txt", delimiter=",")
     # the stanza's seed (0), one initialisation
     reference = _reference(vot_sequence, {0: _polygon_bbox_sent(polygons[0])}, seed=0)
-    np.testing.assert_allclose(xywh, reference, atol=1e-3)
+    np.testing.assert_allclose(xywh, reference, atol=TRAX_ATOL)
 
 
 def test_region_conversion_and_params() -> None:

@@ -73,10 +73,10 @@ def test_trace_records_every_iteration_consistently(runs):
             assert list(it.actions) == list(it.probabilities.argmax(axis=1))
         if f.redetection is None and f.unconverged:  # wandered max_iter steps: kept its start
             assert f.n_iterations == FAST.max_iter
-            np.testing.assert_array_equal(f.box, f.iterations[0].box_in)
-        elif f.redetection is None:  # accepted: the refined box is the result
-            last = f.iterations[-1]
-            assert np.array_equal(f.box, last.box_in) or np.array_equal(f.box, last.box_out)
+            np.testing.assert_array_equal(f.next_start, f.iterations[0].box_in)
+        elif f.redetection is None:  # accepted: the refined box is the result (or regressed)
+            last, refined = f.iterations[-1], f.next_start
+            assert np.array_equal(refined, last.box_in) or np.array_equal(refined, last.box_out)
             assert f.confidence > 0.5 and not f.failed
         else:  # re-detection runs exactly when the refined box scored <= 0.5
             assert f.redetection.candidates.shape == (256, 4)
@@ -324,9 +324,9 @@ def test_unconverged_loop_keeps_its_start_box(easy, monkeypatch):
         assert ft.n_iterations == 6 and ft.unconverged == fallback
         assert ft.redetection is None and not ft.failed
         if fallback:
-            np.testing.assert_array_equal(ft.box, start)
+            np.testing.assert_array_equal(ft.next_start, start)
         else:
-            assert ft.box[2] < start[2] * 0.9  # the thesis: six 3 % shrinks
+            assert ft.next_start[2] < start[2] * 0.9  # the thesis: six 3 % shrinks
         assert type(ft).from_json(ft.to_json()).unconverged == fallback
 
 
@@ -438,8 +438,7 @@ def test_box_regression_reports_the_regressed_box(easy, feedback):
     accepted = [f for f in frames[1:] if not f.failed]
     assert accepted
     for prev, cur in zip(frames, frames[1:], strict=False):
-        start = prev.box if prev.tracked_box is None else prev.tracked_box
-        np.testing.assert_array_equal(cur.start_box, start)
+        np.testing.assert_array_equal(cur.start_box, prev.next_start)
     if feedback:
         assert all(f.tracked_box is None for f in frames)
     else:  # the same tracking as without the regression: only the reported boxes differ
@@ -448,7 +447,7 @@ def test_box_regression_reports_the_regressed_box(easy, feedback):
         )
         seq_box = Box.from_xywh(*easy.groundtruth[0])
         for f, g in zip(frames, track_sequence(plain.tracker, seq, seq_box, 0, 8), strict=True):
-            np.testing.assert_array_equal(f.box if f.tracked_box is None else f.tracked_box, g.box)
+            np.testing.assert_array_equal(f.next_start, g.box)
         assert all(f.tracked_box is not None for f in accepted)
         assert any(not np.array_equal(f.tracked_box, f.box) for f in accepted)
         ft = accepted[0]
