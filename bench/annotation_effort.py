@@ -406,6 +406,135 @@ def replay(dump: Path, roots: list[Path], threshold: float = 0.5) -> dict[str, A
     return out
 
 
+def _pass_box(v: list[Any]) -> Any:
+    from app.annotation.merge import PassBox
+
+    return PassBox(tuple(v[0]), float(v[1]), bool(v[2]), bool(v[3]))
+
+
+def _error_kind(box: Any, gt: Any) -> str:
+    """Why a box with IoU < 0.5 is wrong: ``lost`` (IoU < 0.1: on something else), else
+    ``size`` (its centre is right: the ground truth's size there would pass), ``position``
+    (its size is right: at the ground truth's centre it would pass) or ``both``."""
+    if iou(box, gt) < 0.1:
+        return "lost"
+    cx, cy = box[0] + box[2] / 2, box[1] + box[3] / 2
+    gx, gy = gt[0] + gt[2] / 2, gt[1] + gt[3] / 2
+    if iou((cx - gt[2] / 2, cy - gt[3] / 2, gt[2], gt[3]), gt) >= IOU_OK:
+        return "size"
+    if iou((gx - box[2] / 2, gy - box[3] / 2, box[2], box[3]), gt) >= IOU_OK:
+        return "position"
+    return "both"
+
+
+def explain(dump: Path, roots: list[Path], threshold: float = 0.5) -> dict[str, Any]:
+    """Where the corrections of a ``--dump`` come from (``--explain``). For every state
+    whose first wrong frame ``f`` the annotator corrected: the segment it lies in (``tail``:
+    after the last keyframe) and the pass the merged box there came from; that pass's
+    distance from its keyframe (``gap``; a forward pass: ``f - start``); what the tracker
+    said at ``f``: ``failed`` (confidence <= ``threshold`` even after re-detection: the box
+    is held from the frame before), ``low`` (confidence <= ``threshold``, not failed),
+    ``redetected`` (the refinement's confidence fell to the threshold and a re-detection
+    found a box above it) or ``sure`` (none of these: *confidently wrong*); the first frame
+    of the pass with any of these (``doubt_onset_gap``); the IoU of the pass's box with
+    the ground truth at ``f`` and :func:`_error_kind`; its area against the ground truth's;
+    and the IoU the keyframe's own box, held, would have had there. Per dump: the rows and
+    the counts per class. ``held``: the pass's box at ``f`` is its box of the frame before
+    (a failed TIMR pass keeps its last estimate)."""
+    from app.annotation.merge import merge_passes
+
+    gts = {
+        s.name: np.asarray(s.groundtruth, dtype=np.float64)
+        for root in roots
+        for s in find_sequences(root)
+    }
+    out: dict[str, Any] = {}
+    for path in sorted(dump.glob("*.json")):
+        d = json.loads(path.read_text())
+        gt = gts[path.stem.rsplit("_", 2)[0]]
+        merge = d.get("workflow", {}).get("merge", "crossfade")
+        rows: list[dict[str, Any]] = []
+        for st in d["states"]:
+            f = st["first_wrong"]
+            if f is None:
+                continue
+            keys = {int(k): v for k, v in st["keyframes"].items()}
+            seg = next((s for s in st["segments"] if s["start_frame"] < f < s["end_frame"]), None)
+            row: dict[str, Any] = {"frame": f, "segment": None, "source": None}
+            rows.append(row)
+            if seg is None:  # before the first keyframe: no pass there
+                continue
+            a, b = seg["start_frame"], seg["end_frame"]
+            runs = (("forward", seg["forward_run"]), ("backward", seg["backward_run"]))
+            passes = {
+                name: {
+                    int(g): _pass_box(v)
+                    for g, v in d["traces"].get(run or "", {}).items()
+                    if a < int(g) < b
+                }
+                for name, run in runs
+            }
+            m = merge_passes(a, b, passes["forward"], passes["backward"], merge).get(f)
+            row |= {"segment": [a, b], "tail": b not in keys, "source": m and m.source}
+            name = "backward" if row["source"] == "backward" else "forward"
+            p = passes[name].get(f)
+            if p is None:
+                continue
+            start = a if name == "forward" else b
+            step = 1 if name == "forward" else -1
+
+            def said(q: Any) -> str:
+                if q.failed:
+                    return "failed"
+                if q.confidence <= threshold:
+                    return "low"
+                return "redetected" if q.redetected else "sure"
+
+            onset = next(
+                (
+                    g
+                    for g in range(start + step, f + step, step)
+                    if (q := passes[name].get(g)) is not None and said(q) != "sure"
+                ),
+                None,
+            )
+            before = passes[name].get(f - step)
+            row |= {
+                "pass": name,
+                "gap": abs(f - start),
+                "held": before is not None and before.box == p.box,
+                "confidence": round(p.confidence, 3),
+                "said": said(p),
+                "doubt_onset_gap": None if onset is None else abs(onset - start),
+                "iou": round(iou(p.box, gt[f]), 3),
+                "kind": _error_kind(p.box, gt[f]),
+                "area_ratio": round(p.box[2] * p.box[3] / float(gt[f][2] * gt[f][3]), 3),
+                "held_keyframe_iou": round(iou(keys[start], gt[f]), 3) if start in keys else None,
+            }
+        tracked = [r for r in rows if "gap" in r]
+        summary: dict[str, Any] = {
+            "corrections": len(rows) + 1,  # the first box counts as one
+            "in_tail": sum(bool(r.get("tail")) for r in rows),
+        }
+        for said_as in ("failed", "low", "redetected", "sure"):
+            summary[said_as] = sum(r["said"] == said_as for r in tracked)
+        summary["held"] = sum(r["held"] for r in tracked)
+        summary["warned_earlier"] = sum(
+            r["doubt_onset_gap"] is not None and r["doubt_onset_gap"] < r["gap"] for r in tracked
+        )
+        for kind in ("lost", "size", "position", "both"):
+            summary[kind] = sum(r["kind"] == kind for r in tracked)
+        for label, lo, hi in (("gap_1", 1, 1), ("gap_2_5", 2, 5), ("gap_6_20", 6, 20)):
+            summary[label] = sum(lo <= r["gap"] <= hi for r in tracked)
+        summary["gap_over_20"] = sum(r["gap"] > 20 for r in tracked)
+        summary["held_keyframe_right"] = sum(
+            (r["held_keyframe_iou"] or 0) >= IOU_OK for r in tracked
+        )
+        out[path.stem] = {"summary": summary, "rows": rows}
+        print(path.stem, summary, flush=True)
+    return out
+
+
 def wrong_frames(track: dict[int, list[float]], gt: np.ndarray, frames: list[int]) -> list[int]:
     return [f for f in frames if (b := track.get(f)) is None or iou(b, gt[f]) < IOU_OK]
 
@@ -689,7 +818,20 @@ def main(argv: list[str] | None = None) -> int:
         help="replay a --dump folder with the fallback off and on (no server, no tracker; "
         "--root: where its sequences' ground truth is) and write that to --json",
     )
+    p.add_argument(
+        "--explain",
+        type=Path,
+        default=None,
+        help="where a --dump folder's corrections come from (no server, no tracker; --root: "
+        "where its sequences' ground truth is): per correction the pass, its distance from "
+        "its keyframe, whether the tracker said it was doubtful; written to --json",
+    )
     args = p.parse_args(argv)
+    if args.explain is not None:
+        result = explain(args.explain, args.root)
+        if args.json:
+            args.json.write_text(json.dumps(result, indent=1))
+        return 0
     if args.replay is not None:
         result = replay(args.replay, args.root)
         if args.json:

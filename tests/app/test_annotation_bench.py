@@ -114,3 +114,65 @@ def test_dump_and_replay_reproduce_every_state(tmp_path):
     assert rc == 0
     row = json.loads((tmp_path / "replay.json").read_text())["Synth_segments_s0"]
     assert row["states"] == row["reproduced"] == corrections
+
+
+def test_explain_classifies_each_correction_of_a_crafted_dump(tmp_path):
+    # --explain on a dump written by hand (no server): keyframe 0, the tail's forward
+    # pass right on frames 1-2, then wrong on frame 3 with confidence 0.9 (confidently
+    # wrong, off by position); after the correction at 3, a pass that fails on frame 5
+    # with its box the right size, centred right but twice as large (wrong by size).
+    bench = _bench()
+    root = tmp_path / "seqs"
+    gt = _otb_folder(root, "Synth", 8, seed=3)
+
+    def box(f, dx=0.0, scale=1.0):
+        x, y, w, h = (float(v) for v in gt[f])
+        cx, cy = x + w / 2 + dx * w, y + h / 2
+        return [cx - scale * w / 2, cy - scale * h / 2, scale * w, scale * h]
+
+    first = {str(f): [box(f), 0.95, False, False] for f in (1, 2)}
+    first["3"] = [box(3, dx=0.45), 0.9, False, False]
+    second = {"4": [box(4), 0.3, False, True], "5": [box(5, scale=1.6), 0.1, True, True]}
+    states = [
+        {
+            "first_wrong": 3,
+            "keyframes": {"0": box(0)},
+            "segments": [
+                {"start_frame": 0, "end_frame": 8, "forward_run": "r1", "backward_run": None}
+            ],
+        },
+        {
+            "first_wrong": 5,
+            "keyframes": {"0": box(0), "3": box(3)},
+            "segments": [
+                {"start_frame": 0, "end_frame": 3, "forward_run": "r1", "backward_run": None},
+                {"start_frame": 3, "end_frame": 8, "forward_run": "r2", "backward_run": None},
+            ],
+        },
+        {"first_wrong": None, "keyframes": {}, "segments": []},
+    ]
+    dump = tmp_path / "dump"
+    dump.mkdir()
+    (dump / "Synth_segments_s0.json").write_text(
+        json.dumps(
+            {
+                "workflow": {"merge": "crossfade"},
+                "states": states,
+                "traces": {"r1": first, "r2": second},
+            }
+        )
+    )
+    out = tmp_path / "explain.json"
+    assert bench.main(["--root", str(root), "--explain", str(dump), "--json", str(out)]) == 0
+    body = json.loads(out.read_text())["Synth_segments_s0"]
+    one, two = body["rows"]
+    assert (one["frame"], one["gap"], one["said"], one["kind"]) == (3, 3, "sure", "position")
+    assert one["tail"] and one["source"] == "forward" and one["doubt_onset_gap"] is None
+    assert (two["frame"], two["gap"], two["said"], two["kind"]) == (5, 2, "failed", "size")
+    assert not one["held"] and not two["held"]
+    assert two["doubt_onset_gap"] == 1  # frame 4: re-detected at confidence 0.3
+    assert two["area_ratio"] == round(1.6**2, 3)
+    s = body["summary"]
+    assert s["corrections"] == 3 and s["in_tail"] == 2
+    assert (s["sure"], s["failed"], s["warned_earlier"]) == (1, 1, 1)
+    assert (s["position"], s["size"], s["gap_2_5"]) == (1, 1, 2)
