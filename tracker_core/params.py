@@ -149,8 +149,9 @@ class TrackerParams:
     # every accepted frame's box. The refinement keeps the first box's aspect ratio and
     # moves in 3 % steps; the regression can change both. 0: off (the thesis). 1000 (round
     # 6): the data/train validation targets, 3 seeds, one thread, the same tracks (the
-    # samples have their own random stream): 0.619 +- 0.026 against 0.603 +- 0.023 without,
-    # ahead on every seed; with feedback 0.594 +- 0.020 (docs/results.md, round 6).
+    # samples have their own random stream): 0.625 +- 0.026 against 0.612 +- 0.024 without,
+    # ahead on every seed; with feedback 0.598 +- 0.021. data/eval 0.572 +- 0.007 against
+    # 0.563 +- 0.005 (docs/results.md, round 6).
     bbox_regression_samples: int = 1000
     bbox_regression_alpha: float = 1000.0  # ridge weight (py-MDNet: 1000)
     bbox_regression_max_offset: float = 0.5  # per-component clip of a predicted offset
