@@ -355,6 +355,17 @@ def _replayed_track(
     return boxes
 
 
+def _dump_files(dump: Path, roots: list[Path]) -> Iterator[tuple[Path, np.ndarray, dict[str, Any]]]:
+    """Each ``--dump`` file (sorted): its path, its sequence's ground truth, its content."""
+    gts = {
+        s.name: np.asarray(s.groundtruth, dtype=np.float64)
+        for root in roots
+        for s in find_sequences(root)
+    }
+    for path in sorted(dump.glob("*.json")):
+        yield path, gts[path.stem.rsplit("_", 2)[0]], json.loads(path.read_text())
+
+
 def replay(dump: Path, roots: list[Path], threshold: float = 0.5) -> dict[str, Any]:
     """Replay every dumped state with the fallback off and on: the merge is a pure function
     of the passes and keyframes, so where both give the same first wrong frame in every
@@ -364,16 +375,8 @@ def replay(dump: Path, roots: list[Path], threshold: float = 0.5) -> dict[str, A
     the fallback on it is earlier: the fallback broke a frame the annotator must correct,
     or later: it fixed one), and the frames with ground truth the fallback changes, breaks
     (IoU >= 0.5 -> < 0.5) and fixes."""
-    gts = {
-        s.name: np.asarray(s.groundtruth, dtype=np.float64)
-        for root in roots
-        for s in find_sequences(root)
-    }
     out: dict[str, Any] = {}
-    for path in sorted(dump.glob("*.json")):
-        d = json.loads(path.read_text())
-        name = path.stem.rsplit("_", 2)[0]
-        gt = gts[name]
+    for path, gt, d in _dump_files(dump, roots):
         frames = valid_gt(gt)
         merge = d.get("workflow", {}).get("merge", "crossfade")
         used = bool(d.get("workflow", {}).get("fallback", False))
@@ -443,15 +446,8 @@ def explain(dump: Path, roots: list[Path], threshold: float = 0.5) -> dict[str, 
     (a failed TIMR pass keeps its last estimate)."""
     from app.annotation.merge import merge_passes
 
-    gts = {
-        s.name: np.asarray(s.groundtruth, dtype=np.float64)
-        for root in roots
-        for s in find_sequences(root)
-    }
     out: dict[str, Any] = {}
-    for path in sorted(dump.glob("*.json")):
-        d = json.loads(path.read_text())
-        gt = gts[path.stem.rsplit("_", 2)[0]]
+    for path, gt, d in _dump_files(dump, roots):
         merge = d.get("workflow", {}).get("merge", "crossfade")
         rows: list[dict[str, Any]] = []
         for st in d["states"]:
