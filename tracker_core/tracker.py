@@ -21,6 +21,10 @@ Choices where Algorithm 1 is silent (all in :class:`~tracker_core.params.Tracker
   step): left-right-left cycles would otherwise run to ``max_iter`` (ADNet does the same).
 * When re-detection fails too, the frame keeps the previous estimate (py-MDNet), so a
   lost target does not drag the box away.
+* Box regression (``TrackerParams.bbox_regression_samples``, ours: MDNet's): an accepted
+  frame reports its refined box regressed by a ridge fit of the first frame
+  (tracker_core.regression); the next frame searches from the refined box
+  (``FrameTrace.tracked_box``), so the tracking is the same as without it.
 * Online updates optimise the Transformation-Net and Confidence-Net losses summed (the
   offline alternation is kept for offline training), in one forward pass. Hard negatives
   are picked from each iteration's own pool, but the pools of an update are scored
