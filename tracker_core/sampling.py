@@ -13,6 +13,8 @@ All functions take a ``numpy.random.Generator``; nothing reads a global RNG.
 
 from __future__ import annotations
 
+from functools import partial
+
 import numpy as np
 
 from tracker_core.actions import (
@@ -86,14 +88,12 @@ def iou_filtered(
     Draws in rounds of ``2n`` and stops after ``max_rounds``: near the frame's corner cases
     (huge boxes, tight ranges) it may return fewer than ``n`` rather than loop forever.
     """
+    sampler = gaussian_samples if kind == "gaussian" else partial(uniform_samples, aspect=aspect)
     ref = np.asarray(box, dtype=np.float64).reshape(1, 4)
     kept: list[np.ndarray] = []
     count = 0
     for _ in range(max_rounds):
-        if kind == "gaussian":
-            cand = gaussian_samples(rng, box, max(2 * n, 16), trans, scale)
-        else:
-            cand = uniform_samples(rng, box, max(2 * n, 16), trans, scale, aspect)
+        cand = sampler(rng, box, max(2 * n, 16), trans, scale)
         iou = iou_cxcywh(cand, ref)
         good = cand[(iou >= iou_min) & (iou <= iou_max)]
         kept.append(good)

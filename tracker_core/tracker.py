@@ -522,6 +522,8 @@ class TIMRTracker:
 
     @property
     def box(self) -> Box:
+        """Where the next frame's search starts: the last refined box, not its regression
+        (a frame's reported result is its ``FrameTrace.box``)."""
         if self._box is None:
             raise RuntimeError("tracker is not initialised")
         return Box.from_array(self._box)
