@@ -173,14 +173,15 @@ def group_iou(group: int, boxes: np.ndarray, reference: np.ndarray) -> np.ndarra
 def mt_labels(samples: np.ndarray, reference: np.ndarray, sigma: float = SIGMA) -> np.ndarray:
     """Multiple 1-hot labels: (N, 3) action index per group for each sample box."""
     s = np.asarray(samples, dtype=np.float64).reshape(-1, 4)
-    n = len(s)
-    labels = np.empty((n, len(GROUPS)), dtype=np.int64)
-    for g in range(len(GROUPS)):
-        ious = np.empty((n, 3))
-        for a in range(3):
-            acts = np.full((n, len(GROUPS)), NULL_ACTION)
-            acts[:, g] = a
-            ious[:, a] = group_iou(g, apply_mt(s, acts, sigma), reference)
+    n, k = len(s), len(GROUPS)
+    # every (group, action) pair applied to every sample in one batch: row (g * 3 + a) * n + i
+    acts = np.full((k, 3, n, k), NULL_ACTION)
+    for g in range(k):
+        acts[g, :, :, g] = np.arange(3)[:, None]
+    moved = apply_mt(np.tile(s, (3 * k, 1)), acts.reshape(-1, k), sigma).reshape(k, 3 * n, 4)
+    labels = np.empty((n, k), dtype=np.int64)
+    for g in range(k):
+        ious = group_iou(g, moved[g], reference).reshape(3, n).T
         labels[:, g] = _best_with_null_ties(ious, NULL_ACTION)
     return labels
 

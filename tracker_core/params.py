@@ -57,6 +57,18 @@ class TrackerParams:
     proposal_trans: float = 0.6  # as candidate_trans (py-MDNet): std 0.3 x mean(w, h)
     proposal_scale: float = 1.05
     proposal_top: int = 5
+    # ours (issue 12 round 7): the proposals (or, without them, the refinement) start from
+    # the last box moved by this share of the target's velocity (an average of the centre's
+    # steps between consecutive accepted frames, ``motion_smoothing`` the newest step's
+    # weight, each step at most ``motion_max_step`` box sizes); the last box stays a
+    # candidate. A failed or re-detected frame forgets the velocity. 0: the thesis (no
+    # motion model). 1.0 (round 7): the data/train validation targets, 3 seeds, one thread:
+    # 0.636 +- 0.042 against 0.625 +- 0.026 without (within the spread: Human3 is a coin
+    # flip, 0.407 on one seed; the other nine +0.002), 2.75 iterations per frame against
+    # 3.31; 0.5: 0.619 +- 0.038, 2.61 (docs/results.md, round 7).
+    motion_prior: float = 1.0
+    motion_smoothing: float = 0.5
+    motion_max_step: float = 1.0
     # --- first frame (3.5.5)
     # conv4-fc9 are trained for 30 iterations in the thesis, from offline-trained conv4-fc5;
     # from a random conv4-fc5 (no offline training) 60 is what tracked (ours, see lr_init).
@@ -184,6 +196,8 @@ class TrackerParams:
             raise ValueError("proposals must be >= 0 and 1 <= proposal_top <= proposals")
         if not 0.0 <= self.candidate_size_anchor <= 1.0:
             raise ValueError("candidate_size_anchor must be in [0, 1]")
+        if self.motion_prior < 0 or not 0.0 < self.motion_smoothing <= 1.0:
+            raise ValueError("motion_prior must be >= 0 and motion_smoothing in (0, 1]")
         if self.init_wide_negatives < 0:
             raise ValueError("init_wide_negatives must be >= 0")
         if self.bbox_regression_samples < 0 or self.bbox_regression_alpha <= 0:

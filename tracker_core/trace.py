@@ -158,6 +158,9 @@ class FrameTrace:
     # which ``box`` is the regression (TrackerParams.bbox_regression_samples, without
     # feedback); None: the next frame starts from ``box``
     tracked_box: np.ndarray | None = None
+    # where the search started instead of ``start_box``: the last box moved by the
+    # target's velocity (TrackerParams.motion_prior); None: it started at ``start_box``
+    predicted_box: np.ndarray | None = None
 
     @property
     def n_iterations(self) -> int:
@@ -186,6 +189,7 @@ class FrameTrace:
             "proposals": None if self.proposals is None else self.proposals.to_json(),
             "unconverged": self.unconverged,
             "tracked_box": None if self.tracked_box is None else self.tracked_box.tolist(),
+            "predicted_box": None if self.predicted_box is None else self.predicted_box.tolist(),
         }
 
     @classmethod
@@ -207,6 +211,7 @@ class FrameTrace:
             else RedetectionTrace.from_json(d["proposals"]),
             unconverged=bool(d.get("unconverged", False)),
             tracked_box=None if d.get("tracked_box") is None else _f64(d["tracked_box"]),
+            predicted_box=None if d.get("predicted_box") is None else _f64(d["predicted_box"]),
         )
 
 

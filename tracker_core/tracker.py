@@ -139,6 +139,10 @@ class TIMRTracker:
         self._frame_index = -1
         self._trans = self.params.candidate_trans
         self._failure_streak = 0  # consecutive failed frames
+        # motion_prior: the target centre's velocity (px per frame) and the last accepted
+        # centre it is measured from (None after a failed frame)
+        self._velocity = np.zeros(2)
+        self._last_centre: np.ndarray | None = None
         # (w, h) of the boxes accepted since the first frame: the target's typical size
         self._sizes: deque[np.ndarray] = deque(maxlen=self.params.long_memory_frames)
         self._regressor: regression.BoxRegressor | None = None  # bbox_regression_samples
@@ -292,6 +296,8 @@ class TIMRTracker:
         t_regress = time.perf_counter() - t0 - (ff.seconds - feat_before)
         self._box = target
         self._failure_streak = 0
+        self._velocity = np.zeros(2)
+        self._last_centre = target[:2].copy()
         self._sizes.clear()  # a given box sets the size (the app's corrections re-initialise)
         self._sizes.append(target[2:].copy())
         self._frame_index = index
@@ -428,9 +434,9 @@ class TIMRTracker:
         ff = _FrameFeatures(img, start, [])
         proposals = None
         t0 = time.perf_counter()
-        refine_from = start
+        refine_from = predicted = self._predicted(start)
         if p.proposals:
-            proposals = self._propose(ff, start)
+            proposals = self._propose(ff, refine_from, start)
             refine_from = proposals.candidates[proposals.chosen]
         t_propose = time.perf_counter() - t0 - ff.seconds
         feat_propose = ff.seconds
@@ -469,6 +475,7 @@ class TIMRTracker:
         failed = conf <= p.confidence_threshold
         result = box
         t0, feat_before = time.perf_counter(), ff.seconds
+        self._follow(box, failed, redetection is not None)
         if not failed:
             self._failure_streak = 0
             self._sizes.append(box[2:].copy())
@@ -508,6 +515,7 @@ class TIMRTracker:
             update=update,
             proposals=proposals,
             unconverged=unconverged,
+            predicted_box=None if predicted is start else predicted.copy(),
             timings=Timings(
                 features=ff.seconds,
                 propose=t_propose,
@@ -636,14 +644,45 @@ class TIMRTracker:
         rest = np.setdiff1d(np.arange(len(boxes)), top)
         return boxes[np.concatenate([top, rest])]
 
-    def _propose(self, ff: _FrameFeatures, around: np.ndarray) -> RedetectionTrace:
-        """Score gaussian candidates (``around`` first) and start from the top ones' mean."""
+    def _predicted(self, last: np.ndarray) -> np.ndarray:
+        """Where this frame's search starts: the last box moved by ``motion_prior`` of the
+        velocity (the last box itself when the prior is off or the velocity unknown)."""
+        if not self.params.motion_prior or not self._velocity.any():
+            return last
+        moved = last.copy()
+        moved[:2] += self.params.motion_prior * self._velocity
+        w, h = self._frame_size
+        return clip_cxcywh(moved, w, h)[0]
+
+    def _follow(self, box: np.ndarray, failed: bool, redetected: bool) -> None:
+        """Update the velocity with an accepted frame's step. A frame whose refinement
+        failed forgets it: a re-detected box's jump is no motion, a held box none."""
+        p = self.params
+        if failed or redetected:
+            self._velocity[:] = 0.0
+            self._last_centre = None if failed else box[:2].copy()
+            return
+        if self._last_centre is not None:
+            step = box[:2] - self._last_centre
+            limit = p.motion_max_step * box[2:].mean()
+            norm = float(np.hypot(*step))
+            if norm > limit:
+                step *= limit / norm
+            self._velocity += p.motion_smoothing * (step - self._velocity)
+        self._last_centre = box[:2].copy()
+
+    def _propose(
+        self, ff: _FrameFeatures, around: np.ndarray, last: np.ndarray
+    ) -> RedetectionTrace:
+        """Score gaussian candidates around ``around`` (it first, then ``last`` where it
+        differs) and start from the top ones' mean."""
         p = self.params
         w, h = self._frame_size
         cand = sampling.gaussian_samples(
             self._rng, around, p.proposals - 1, p.proposal_trans, p.proposal_scale
         )
-        cand = clip_cxcywh(np.vstack([around[None], cand]), w, h)
+        first = [around] if np.array_equal(around, last) else [around, last]
+        cand = clip_cxcywh(np.vstack([*first, cand]), w, h)
         _, scores = self._score(self._features(ff, cand))
         top = scores.topk(p.proposal_top).indices.numpy()
         mean = clip_cxcywh(cand[top].mean(axis=0, keepdims=True), w, h)

@@ -34,6 +34,7 @@ GREY = (170, 170, 170)
 GREEN = (40, 220, 60)
 YELLOW = (255, 230, 0)
 WHITE = (255, 255, 255)
+PINK = (255, 120, 190)
 
 
 def render(s: Session) -> None:
@@ -68,7 +69,7 @@ def render(s: Session) -> None:
 def _draw_run(s: Session, ft: Any) -> None:
     draw, panel = s.scene.draw, s.panel
     if ft is None:
-        for layer in ("final", "refined", "steps", "iter_in", "iter_out"):
+        for layer in ("final", "refined", "predicted", "steps", "iter_in", "iter_out"):
             draw(layer, [], WHITE, 1.0)
         _draw_candidates(s, None)
         with s.quiet():
@@ -79,6 +80,9 @@ def _draw_run(s: Session, ft: Any) -> None:
     # the refinement's own result, where box regression moved the final box off it
     refined = ft.tracked_box
     draw("refined", [] if refined is None else [cxcywh_to_xywh(refined)], WHITE, 1.0)
+    # where the motion prior started the search (the last box moved by the velocity)
+    predicted = ft.predicted_box
+    draw("predicted", [] if predicted is None else [cxcywh_to_xywh(predicted)], PINK, 1.0)
     header = None if s.trace is None else s.trace.header
     n = len(ft.iterations)
     k = n - 1 if s.iteration < 0 or s.iteration >= n else s.iteration
@@ -139,6 +143,9 @@ def frame_text(s: Session, ft: Any, gt: XYWH | None, cmp_ft: Any, cmp_box: XYWH 
         if refined is not None:
             xywh = cxcywh_to_xywh(refined)
             lines.append("regressed from refined box " + ", ".join(f"{v:.1f}" for v in xywh))
+        if ft.predicted_box is not None:
+            dx, dy = ft.predicted_box[:2] - ft.start_box[:2]
+            lines.append(f"search started {dx:+.1f}, {dy:+.1f} px from the last box (motion)")
         if view is not None:
             pairs = zip(view.groups, view.chosen_names, strict=True)
             chosen = ", ".join(f"{g}={a}" for g, a in pairs)

@@ -216,7 +216,7 @@ class TraceRecorder:
         self.complete_frames = 0  # frames inside the first complete_bytes
         self._step = 0
         self._candidates_shown = False
-        self._refined_shown = False
+        self._shown: set[str] = set()  # optional boxes (refined, predicted) shown now
         self._pending = _Pending()
         self._last_flush = time.monotonic()
         self._closed = False
@@ -384,6 +384,16 @@ class TraceRecorder:
         )
         self._pending = _Pending()
 
+    def _log_optional(self, name: str, box: np.ndarray | None) -> None:
+        """``video/<name>``: ``box`` on its frames, cleared on the first frame without it."""
+        path = f"{VIDEO}/{name}"
+        if box is not None:
+            self._rec.log(path, _boxes(box[None], _GREY, [name], 0.5))
+            self._shown.add(path)
+        elif path in self._shown:
+            self._rec.log(path, rr.Clear(recursive=False))
+            self._shown.discard(path)
+
     def _log_result(self, ft: FrameTrace) -> None:
         rec, f = self._rec, ft.index
         color = _RED if ft.failed else _GREEN
@@ -391,12 +401,8 @@ class TraceRecorder:
             f"{VIDEO}/box",
             _boxes(ft.box[None], color, [f"q={ft.confidence:.2f}"], radius=1.5),
         )
-        if ft.tracked_box is not None:  # the box the regression started from
-            rec.log(f"{VIDEO}/refined", _boxes(ft.tracked_box[None], _GREY, ["refined"], 0.5))
-            self._refined_shown = True
-        elif self._refined_shown:
-            rec.log(f"{VIDEO}/refined", rr.Clear(recursive=False))
-            self._refined_shown = False
+        self._log_optional("refined", ft.tracked_box)  # the box the regression started from
+        self._log_optional("predicted", ft.predicted_box)  # the motion prior's search start
         rec.log("confidence/final", rr.Scalars(ft.confidence))
         rec.log("confidence/threshold", rr.Scalars(self.options.confidence_threshold))
         rec.log("iterations", rr.Scalars(ft.n_iterations))

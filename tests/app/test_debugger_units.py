@@ -244,6 +244,15 @@ def test_frame_text_names_the_refined_box_of_a_regressed_frame():
     assert f"regressed from refined box {x:.1f}, {y:.1f}, {w:.1f}, {h:.1f}" in text
 
 
+def test_frame_text_names_the_motion_prior_s_search_start():
+    ft = crafted_frames()[2]
+    s = SimpleNamespace(trace=object(), iteration_shown=None)
+    assert "motion" not in frame_text(s, ft, None, None, None)  # type: ignore[arg-type]
+    moved = dataclasses.replace(ft, predicted_box=ft.start_box + np.array([3.25, -1.5, 0, 0]))
+    text = frame_text(s, moved, None, None, None)  # type: ignore[arg-type]
+    assert "search started +3.2, -1.5 px from the last box (motion)" in text
+
+
 def test_groundtruth_file(tmp_path):
     assert load_groundtruth(tmp_path, 3) is None
     (tmp_path / "groundtruth.txt").write_text("1,2,3,4\nnan,nan,nan,nan\n5\t6 7 8\n9,9,9\n")

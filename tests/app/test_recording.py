@@ -242,28 +242,30 @@ def test_recording_of_a_trace_reads_back_frame_by_frame(tmp_path, mode):
     assert labels[0]["value"][0] == f"1: {action_label(header, first.iterations[0].actions)}"
 
 
-def test_box_regression_shows_the_refined_box_on_its_frames(tmp_path):
-    """Frames whose final box is a regression of the refined one (``tracked_box``) also
-    show the refined box; on the frames between, it is cleared."""
+@pytest.mark.parametrize(
+    "field, entity", [("tracked_box", "refined"), ("predicted_box", "predicted")]
+)
+def test_optional_boxes_show_on_their_frames_only(tmp_path, field, entity):
+    """The refined box of a regressed frame (``tracked_box``) and the motion prior's search
+    start (``predicted_box``) show on the frames that have one; on the frames between,
+    they are cleared."""
     header, frames = fake_run(n=6, redetect=())
-    regressed = {1, 2, 4}
+    having = {1, 2, 4}
     frames = [
-        dataclasses.replace(f, tracked_box=f.box + [1.0, -1.0, 0.5, 0.5])
-        if f.index in regressed
-        else f
+        dataclasses.replace(f, **{field: f.box + [1.0, -1.0, 0.5, 0.5]}) if f.index in having else f
         for f in frames
     ]
     context = RunContext("abcdef012345")
     path = write_recording(tmp_path / "r.rrd", header, frames, _images(fake_images(6)), context)
     store = read_store(path)
     check_against_trace(store, frames, header)
-    refined = rows(store, "/video/refined", "Boxes2D:centers", "frame")
-    assert [r["frame"] for r in refined] == sorted(regressed)
-    for r in refined:
-        box = frames[r["frame"]].tracked_box
+    shown = rows(store, f"/video/{entity}", "Boxes2D:centers", "frame")
+    assert [r["frame"] for r in shown] == sorted(having)
+    for r in shown:
+        box = getattr(frames[r["frame"]], field)
         assert box is not None and r["value"][0] == pytest.approx(box[:2].tolist(), abs=1e-3)
-    cleared = {e["frame"] for e in rows(store, "/video/refined", "Clear:is_recursive", "frame")}
-    assert cleared == {3, 5}  # the plain frames after a regressed one
+    cleared = {e["frame"] for e in rows(store, f"/video/{entity}", "Clear:is_recursive", "frame")}
+    assert cleared == {3, 5}  # the plain frames after one that had it
 
 
 def test_a_flushed_prefix_of_a_live_recording_is_readable(tmp_path):

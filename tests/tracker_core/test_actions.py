@@ -288,6 +288,20 @@ def test_mt_labels_batched() -> None:
     )
 
 
+def test_mt_labels_of_a_batch_are_each_sample_s_own() -> None:
+    """Labelling many samples at once (one batched pass over all group actions) gives each
+    the label it gets alone, on random boxes of any size, ties included."""
+    rng = np.random.default_rng(0)
+    for _ in range(50):
+        ref = np.array([*rng.uniform(0, 500, 2), *rng.uniform(2, 200, 2)])
+        n = int(rng.integers(1, 40))
+        samples = ref + rng.normal(0, 0.1, (n, 4)) * np.r_[ref[2:], ref[2:]]
+        samples[:, 2:] = np.abs(samples[:, 2:]) + 0.5
+        samples[: n // 3] = ref  # exact ties: "none" everywhere
+        alone = np.concatenate([mt_labels(b, ref) for b in samples])
+        np.testing.assert_array_equal(mt_labels(samples, ref), alone)
+
+
 def test_mt_labels_custom_sigma() -> None:
     # 2 steps of 0.03 are 12 px: with sigma 0.1 (20 px steps) a step overshoots by 8 px,
     # still better than 12 px off.

@@ -455,3 +455,41 @@ def test_box_regression_reports_the_regressed_box(easy, feedback):
         np.testing.assert_array_equal(back.tracked_box, ft.tracked_box)
     with pytest.raises(ValueError, match="bbox_regression"):
         TrackerParams(bbox_regression_samples=-1)
+
+
+def test_motion_prior_starts_the_search_ahead_of_the_last_box(easy):
+    """The proposals are drawn around the last box moved by the velocity (candidate 0), the
+    last box itself competes (candidate 1); a failed frame forgets the velocity."""
+    params = dataclasses.replace(
+        FAST, update_lag=0, init_iterations=3, proposals=8, motion_prior=0.5
+    )
+    tracker = create_tracker("mt", None, 0, params).tracker
+    tracker.initialize(easy.frames[0], Box.from_xywh(*easy.groundtruth[0]))
+    last = tracker._box.copy()
+    tracker._velocity = np.array([12.0, -6.0])
+    ft = tracker.track(easy.frames[1])
+    np.testing.assert_allclose(ft.proposals.candidates[0], last + [6.0, -3.0, 0.0, 0.0])
+    np.testing.assert_array_equal(ft.proposals.candidates[1], last)
+    np.testing.assert_array_equal(ft.predicted_box, ft.proposals.candidates[0])
+    back = type(ft).from_json(ft.to_json())
+    np.testing.assert_array_equal(back.predicted_box, ft.predicted_box)
+    assert ft.proposals.candidates.shape == (8 + 1 + 1, 4)  # 7 drawn, 2 given, their mean
+    noise = np.random.default_rng(0).integers(0, 256, easy.frames[2].shape, dtype=np.uint8)
+    for _ in range(3):
+        if tracker.track(noise).failed:
+            break
+    assert not tracker._velocity.any() and tracker._last_centre is None
+    with pytest.raises(ValueError, match="motion_prior"):
+        TrackerParams(motion_prior=-1.0)
+
+
+def test_velocity_averages_clipped_steps_of_accepted_frames():
+    tracker = TIMRTracker(TIMRNet(ModelConfig(mode="mt")), TrackerParams(motion_smoothing=0.5))
+    tracker._last_centre = np.array([100.0, 100.0])
+    tracker._follow(np.array([110.0, 100.0, 20.0, 20.0]), failed=False, redetected=False)
+    np.testing.assert_allclose(tracker._velocity, [5.0, 0.0])
+    tracker._follow(np.array([110.0, 200.0, 20.0, 20.0]), failed=False, redetected=False)
+    np.testing.assert_allclose(tracker._velocity, [2.5, 10.0])  # a 100 px step counts as 20
+    tracker._follow(np.array([300.0, 300.0, 20.0, 20.0]), failed=False, redetected=True)
+    assert not tracker._velocity.any()  # a re-detection's jump is no motion ...
+    np.testing.assert_array_equal(tracker._last_centre, [300.0, 300.0])  # ... but a start
