@@ -145,6 +145,7 @@ class TIMRTracker:
         self._last_centre: np.ndarray | None = None
         # (w, h) of the boxes accepted since the first frame: the target's typical size
         self._sizes: deque[np.ndarray] = deque(maxlen=self.params.long_memory_frames)
+        self._typical: np.ndarray | None = None  # their median, while no size is added
         self._regressor: regression.BoxRegressor | None = None  # bbox_regression_samples
         # the regression's samples come from their own stream: without feedback, a run with
         # the regression tracks exactly as one without (only the reported boxes differ)
@@ -299,7 +300,7 @@ class TIMRTracker:
         self._velocity = np.zeros(2)
         self._last_centre = target[:2].copy()
         self._sizes.clear()  # a given box sets the size (the app's corrections re-initialise)
-        self._sizes.append(target[2:].copy())
+        self._add_size(target)
         self._frame_index = index
         _, conf = self._score(self._features(ff, target))
         total = time.perf_counter() - t_start
@@ -478,7 +479,7 @@ class TIMRTracker:
         self._follow(box, failed, redetection is not None)
         if not failed:
             self._failure_streak = 0
-            self._sizes.append(box[2:].copy())
+            self._add_size(box)
             if self._regressor is not None:
                 result = self._regress(ff, box)
                 if p.bbox_regression_feedback:
@@ -644,6 +645,10 @@ class TIMRTracker:
         rest = np.setdiff1d(np.arange(len(boxes)), top)
         return boxes[np.concatenate([top, rest])]
 
+    def _add_size(self, box: np.ndarray) -> None:
+        self._sizes.append(box[2:].copy())
+        self._typical = None
+
     def _predicted(self, last: np.ndarray) -> np.ndarray:
         """Where this frame's search starts: the last box moved by ``motion_prior`` of the
         velocity (the last box itself when the prior is off or the velocity unknown)."""
@@ -704,7 +709,9 @@ class TIMRTracker:
             self._rng, around, p.n_candidates - n_anchor, self._trans, p.candidate_scale
         )
         if n_anchor:
-            typical = np.concatenate([around[:2], np.median(np.array(self._sizes), axis=0)])
+            if self._typical is None:  # once per failure streak: the sizes wait for a success
+                self._typical = np.median(np.array(self._sizes), axis=0)
+            typical = np.concatenate([around[:2], self._typical])
             anchored = sampling.gaussian_samples(
                 self._rng, typical, n_anchor, self._trans, p.candidate_scale
             )

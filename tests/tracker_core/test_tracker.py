@@ -196,13 +196,18 @@ def test_proposals_are_scored_and_the_refinement_starts_from_their_best(easy):
     params = dataclasses.replace(FAST, proposals=16, proposal_top=4)
     _, frames = _run_with(short, params)
     assert frames[0].proposals is None  # the first frame is given
+    assert frames[1].predicted_box is None  # no velocity yet
+    assert any(ft.predicted_box is not None for ft in frames[2:])  # the target moves
     for ft in frames[1:]:
         prop = ft.proposals
-        assert prop is not None and prop.candidates.shape == (17, 4) and prop.chosen == 16
-        np.testing.assert_array_equal(prop.candidates[0], ft.start_box)  # the last box competes
-        top = np.argsort(-prop.scores[:16])[:4]
-        np.testing.assert_allclose(prop.candidates[16], prop.candidates[top].mean(0), atol=1e-9)
-        np.testing.assert_array_equal(ft.iterations[0].box_in, prop.candidates[16])
+        # drawn around the motion prior's prediction, which comes first, the last box next
+        first = [ft.start_box] if ft.predicted_box is None else [ft.predicted_box, ft.start_box]
+        n = 16 + len(first) - 1
+        assert prop is not None and prop.candidates.shape == (n + 1, 4) and prop.chosen == n
+        np.testing.assert_array_equal(prop.candidates[: len(first)], first)
+        top = np.argsort(-prop.scores[:n])[:4]
+        np.testing.assert_allclose(prop.candidates[n], prop.candidates[top].mean(0), atol=1e-9)
+        np.testing.assert_array_equal(ft.iterations[0].box_in, prop.candidates[n])
         assert ft.timings.propose > 0.0
     back = type(frames[1]).from_json(frames[1].to_json())
     np.testing.assert_array_equal(back.proposals.scores, frames[1].proposals.scores)
