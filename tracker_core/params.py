@@ -62,11 +62,12 @@ class TrackerParams:
     # steps between consecutive accepted frames, ``motion_smoothing`` the newest step's
     # weight, each step at most ``motion_max_step`` box sizes); the last box stays a
     # candidate. A failed or re-detected frame forgets the velocity. 0: the thesis (no
-    # motion model). 1.0 (round 7): the data/train validation targets, 3 seeds, one thread:
-    # 0.636 +- 0.042 against 0.625 +- 0.026 without (within the spread: Human3 is a coin
-    # flip, 0.407 on one seed; the other nine +0.002), 2.75 iterations per frame against
-    # 3.31; 0.5: 0.619 +- 0.038, 2.61 (docs/results.md, round 7).
-    motion_prior: float = 1.0
+    # motion model), the default. 1.0 (round 7), 3 seeds, one thread: the data/train
+    # validation targets 0.636 +- 0.042 against 0.625 +- 0.026 without (within the spread:
+    # Human3 is a coin flip, 0.407 on one seed; the other nine +0.002), data/eval 0.555 +-
+    # 0.033 against 0.572 +- 0.007 (Jumping lost on one seed: its target turns every 5-10
+    # frames). 0.5: validation 0.619 +- 0.038 (docs/results.md, round 7).
+    motion_prior: float = 0.0
     motion_smoothing: float = 0.5
     motion_max_step: float = 1.0
     # --- first frame (3.5.5)

@@ -193,7 +193,7 @@ def _run_with(seq, params: TrackerParams, weights=None, backbone=None, seed: int
 
 def test_proposals_are_scored_and_the_refinement_starts_from_their_best(easy):
     short = make_sequence(dataclasses.replace(EASY, n_frames=6))
-    params = dataclasses.replace(FAST, proposals=16, proposal_top=4)
+    params = dataclasses.replace(FAST, proposals=16, proposal_top=4, motion_prior=1.0)
     _, frames = _run_with(short, params)
     assert frames[0].proposals is None  # the first frame is given
     assert frames[1].predicted_box is None  # no velocity yet
