@@ -96,6 +96,9 @@ class PassBox:
     confidence: float  # NaN when the tracker has no score (CSRT)
     failed: bool = False
     redetected: bool = False
+    # the refined box the regression started from (FrameTrace.tracked_box; None: no
+    # regression, the box is the refined one), for the review list
+    tracked_box: XYWH | None = None
 
 
 @dataclass(frozen=True, slots=True)

@@ -15,6 +15,11 @@ from app.storage import DataDir
 log = logging.getLogger(__name__)
 
 
+def _xywh(cxcywh: list[float]) -> tuple[float, float, float, float]:
+    cx, cy, w, h = (float(v) for v in cxcywh)
+    return (cx - w / 2, cy - h / 2, w, h)
+
+
 @dataclass(frozen=True, slots=True)
 class _Parsed:
     inode: int
@@ -75,11 +80,13 @@ class AnnotationManager:
             if "header" in d:
                 continue
             cx, cy, w, h = (float(v) for v in d["box"])
+            tracked = d.get("tracked_box")
             boxes[int(d["index"])] = PassBox(
                 (cx - w / 2, cy - h / 2, w, h),  # as FrameTrace.box_xywh
                 float(d["confidence"]),
                 bool(d["failed"]),
                 d.get("redetection") is not None,
+                None if tracked is None else _xywh(tracked),
             )
         with self._guard:
             self._cache[run_id] = _Parsed(st.st_ino, hit.offset + cut, boxes)
