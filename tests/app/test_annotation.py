@@ -12,6 +12,7 @@ import httpx
 import numpy as np
 import pytest
 
+from app.annotation.review import REASON_NAMES
 from tests.app.helpers import app_settings, running_app, serve, synthetic, upload, wait_idle
 from tracker_core.synthetic import write_video
 
@@ -209,12 +210,7 @@ def test_review_list_and_accept(tmp_path, clip):
         assert all(
             i["frame"] not in (0, 25) and i["first"] <= i["frame"] <= i["last"] for i in items
         )
-        assert set().union(*(i["reasons"] for i in items)) <= {
-            "low_confidence",
-            "redetection",
-            "disagreement",
-            "jump",
-        }
+        assert set().union(*(i["reasons"] for i in items)) <= REASON_NAMES
         top = items[0]["frame"]
         r = client.post(f"/api/videos/{vid}/review/{top}/accept")
         assert r.status_code == 201, r.text

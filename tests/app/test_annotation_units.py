@@ -18,7 +18,7 @@ from app.annotation.merge import (
     iou,
     merge_passes,
 )
-from app.annotation.review import review_list
+from app.annotation.review import frame_scores, pass_signals, review_list, signal_score
 from app.db import AnnotationRecord
 
 NAN = float("nan")
@@ -132,36 +132,135 @@ def test_wanted_segments():
     assert got[0][2] is None and got[1][2] == (2.0, 1.0, 5.0, 5.0) and got[2][3] is None
 
 
-def test_review_list_ranks_one_item_per_problem():
-    from app.annotation.merge import MergedBox
+def test_pass_signals_on_a_crafted_pass():
+    """The per-frame signals of one pass, against hand-computed values."""
+    key = (0.0, 0.0, 10.0, 10.0)
+    boxes = {
+        1: PassBox((5.0, 0.0, 10.0, 10.0), 0.9, tracked_box=(5.0, 0.0, 10.0, 10.0)),
+        2: PassBox((5.0, 0.0, 20.0, 10.0), 0.3, tracked_box=(5.0, 0.0, 10.0, 10.0)),
+        3: PassBox((5.0, 0.0, 20.0, 10.0), 0.1, failed=True),
+        4: PassBox((5.0, 0.0, 20.0, 10.0), 0.8, redetected=True),
+    }
+    sig = pass_signals(boxes, 0, key)
+    assert sig[1]["jump"] == pytest.approx(0.5)  # 5 px at a size of 10
+    assert sig[1]["held"] == 0 and sig[1]["size_key"] == 0 and sig[1]["doubt"] == pytest.approx(0.1)
+    assert sig[1]["regression_offset"] == 0 and sig[1]["gap"] == pytest.approx(math.log(2))
+    assert sig[2]["regression_offset"] == pytest.approx(0.5)  # IoU 0.5 with its refined box
+    assert sig[2]["size_key"] == pytest.approx(math.log(2)) == sig[2]["aspect_key"]
+    assert sig[2]["size_step"] == pytest.approx(math.log(2))
+    assert sig[2]["confidence_drop"] == pytest.approx(0.6)  # 0.9 -> 0.3
+    assert sig[2]["jump"] == pytest.approx(5 / math.sqrt(100))  # the centre moved 5 px
+    assert sig[3]["failed"] == 1 and sig[3]["doubt"] == 1 and sig[3]["held"] == 1
+    assert sig[4]["redetected"] == 1 and sig[4]["failed"] == 0
+    assert [sig[f]["doubts_before"] for f in (1, 2, 3, 4)] == pytest.approx(
+        [0, math.log(2), math.log(3), math.log(4)]
+    )
+    assert sig[1]["since_doubt"] == 0 and sig[4]["since_doubt"] == 1
+    assert sig[1]["window_doubt"] == 1.0  # the failure on 3 is within reach
+    # backward: the same boxes walked from keyframe 5 down
+    back = pass_signals(boxes, 5, key, step=-1)
+    assert back[4]["gap"] == pytest.approx(math.log(2)) and back[1]["held"] == 0
+    assert back[3]["held"] == 1 and back[1]["jump"] == pytest.approx(5 / math.sqrt(200))
 
-    track = {f: MergedBox((float(f), 10.0, 20.0, 20.0), "merged") for f in range(20)}
-    track[0] = MergedBox(track[0].box, "user")
-    track[12] = MergedBox((200.0, 10.0, 20.0, 20.0), "forward")  # a jump there and back
-    fwd = {f: _p(float(f), 0.9) for f in range(1, 20)}
-    bwd = {f: _p(float(f), 0.9) for f in range(1, 20)}
-    fwd[12] = _p(200.0, 0.9)
-    for f in (4, 5, 6):  # a stretch of low confidence, worst on 5
-        fwd[f] = _p(float(f), 0.3)
-    fwd[5] = _p(5.0, 0.1)
-    bwd[16] = _p(80.0, 0.9)  # the passes disagree on 16
-    fwd[18] = _p(18.0, 0.9, redetected=True)
-    items = review_list(track, fwd, bwd, {0})
-    by_frame = {i.frame: i for i in items}
-    assert sorted(by_frame) == [5, 12, 16, 18]
-    assert (by_frame[5].first, by_frame[5].last) == (4, 6)
-    assert by_frame[5].reasons == ("low_confidence",)
-    assert by_frame[5].score == pytest.approx(0.5 + 0.5 * 0.4 / 0.5)
-    assert "jump" in by_frame[12].reasons and "disagreement" in by_frame[12].reasons
-    assert by_frame[16].reasons == ("disagreement",)
-    assert by_frame[18].reasons == ("redetection",) and by_frame[18].score == 0.8
-    scores = [i.score for i in items]
-    assert scores == sorted(scores, reverse=True)
-    assert all(math.isfinite(s) and 0 < s <= 1 for s in scores)
-    # keyframes are never listed, and a clean track lists nothing
-    clean = {f: MergedBox((float(f), 10.0, 20.0, 20.0), "merged") for f in range(20)}
-    ok = {f: _p(float(f), 0.9) for f in range(20)}
-    assert review_list(clean, ok, ok, {0}) == []
+
+def _drift_pass(n: int, grow_from: int, conf: float = 0.99) -> dict[int, PassBox]:
+    """A still, confident pass whose box starts growing 4 % a frame from ``grow_from``."""
+    out = {}
+    for f in range(1, n):
+        side = 20.0 * 1.04 ** max(0, f - grow_from)
+        out[f] = PassBox((100.0, 100.0, side, side), conf)
+    return out
+
+
+def _tail(boxes: dict[int, PassBox], keys: dict[int, tuple]) -> dict[int, MergedBox]:
+    track = {f: MergedBox(p.box, "forward") for f, p in boxes.items()}
+    track.update({k: MergedBox(b, "user") for k, b in keys.items()})
+    return track
+
+
+KEY = (100.0, 100.0, 20.0, 20.0)
+
+
+def test_review_list_on_a_clean_pass_lists_nothing():
+    fwd = _drift_pass(60, 1000)
+    assert review_list(_tail(fwd, {0: KEY}), fwd, {}, {0}) == []
+
+
+def test_review_list_flags_a_failure_and_the_doubtful_frames_after_it():
+    """The tracker's failure tops the list; frames with a middling confidence (0.6, which
+    the old rule ignored) are flagged right after a failure, not long after it."""
+    fwd = _drift_pass(60, 1000)
+    for f in range(20, 23):
+        fwd[f] = PassBox(fwd[19].box, 0.05, failed=True)
+    for f in (*range(23, 26), *range(45, 48)):
+        fwd[f] = PassBox(fwd[f].box, 0.6)
+    items = review_list(_tail(fwd, {0: KEY}), fwd, {}, {0})
+    assert [(i.frame, i.first, i.last) for i in items] == [(20, 20, 25)]
+    assert items[0].score == 1.0
+    assert set(items[0].reasons) == {"redetection", "low_confidence", "doubt_earlier"}
+    # accepting frame 23 (a keyframe with its box) starts the count afresh: the failure
+    # before it no longer makes 24-25 suspicious
+    keys = {0: KEY, 23: fwd[23].box}
+    after = review_list(_tail(fwd, keys), fwd, {}, set(keys))
+    assert [(i.frame, i.first, i.last) for i in after] == [(20, 20, 22)]
+
+
+def test_review_list_ranks_by_score_and_keeps_the_tracker_word():
+    fwd = _drift_pass(80, 1000)
+    fwd[10] = PassBox(fwd[10].box, 0.9, redetected=True)
+    for f in range(30, 33):
+        fwd[f] = PassBox(fwd[29].box, 0.02, failed=True)
+    fwd[50] = PassBox(fwd[50].box, 0.3)  # low: the model's ~0.8 above the old rule's 0.7
+    fwd[70] = PassBox((130.0, 100.0, 20.0, 20.0), 0.99)  # a jump there and back
+    items = review_list(_tail(fwd, {0: KEY}), fwd, {}, {0})
+    assert [i.frame for i in items] == [30, 10, 50, 70]
+    model_50 = signal_score({"doubt": 0.7, "since_doubt": 1.0, "size_key": 0.0})
+    assert model_50 > 0.7
+    assert [i.score for i in items] == pytest.approx([1.0, 0.8, model_50, 0.6], abs=1e-6)
+    assert items[3].reasons == ("jump",) and (items[3].first, items[3].last) == (70, 71)
+    assert all(math.isfinite(i.score) and 0.5 <= i.score <= 1 for i in items)
+    assert all(i.first <= i.frame <= i.last for i in items)
+    # scores come from the model where it says more: a confidence of 0.6 two frames
+    # after a failure
+    sig = pass_signals(fwd, 0, KEY)[34]
+    assert signal_score(sig) < 0.5  # confident again: nothing
+    assert signal_score({**sig, "doubt": 0.4}) > 0.5
+
+
+def test_review_list_weighs_a_disagreement_by_each_pass_doubt():
+    """Two passes that disagree: one of them is wrong. The shown (forward) box is
+    suspicious as its own doubt says against the other pass's: even when both look sure,
+    more when only it failed, less when only the other one did."""
+    n = 20
+    fwd = _drift_pass(n, 1000)
+    end = (300.0, 100.0, 20.0, 20.0)
+    keys = {0: KEY, n: end}
+
+    def scores(fwd_fails: bool, bwd_fails: bool) -> dict[int, tuple[float, list[str]]]:
+        forward = dict(fwd)
+        backward = {g: PassBox(end, 0.99) for g in range(1, n)}
+        if fwd_fails:
+            forward[10] = PassBox(fwd[10].box, 0.05, failed=True)
+        if bwd_fails:
+            backward[10] = PassBox(end, 0.05, failed=True)
+        track = merge_passes(0, n, forward, backward)
+        track.update({k: MergedBox(b, "user") for k, b in keys.items()})
+        return frame_scores(track, forward, backward, set(keys))
+
+    even = scores(False, False)
+    assert sorted(even) == list(range(1, n))  # keyframes are not scored
+    assert all("disagreement" in r for _, r in even.values())
+    assert 0.45 <= even[10][0] <= 0.55
+    assert scores(True, False)[10][0] > 0.9
+    assert scores(False, True)[10][0] < 0.1
+    # passes that agree: both would have to be wrong (the lower score counts)
+    same = {g: PassBox(fwd[g].box, 0.99) for g in range(1, n)}
+    worse = dict(same)
+    worse[10] = PassBox(fwd[10].box, 0.05, failed=True)
+    track = merge_passes(0, n, worse, same)
+    track.update({0: MergedBox(KEY, "user"), n: MergedBox(fwd[n - 1].box, "user")})
+    got = frame_scores(track, worse, same, {0, n})
+    assert track[10].source == "merged" and got[10][0] < 0.1
 
 
 def test_the_comparison_rules_pick_one_pass_per_frame():
@@ -307,3 +406,25 @@ def test_csrt_passes_are_never_bridged():
     bwd = {f: _p(100.0) for f in range(1, 10)}
     merged, out = _bridged(fwd, bwd)
     assert out == merged and isinstance(out[1], MergedBox)
+
+
+def test_pass_cache_reads_the_refined_box(tmp_path):
+    """A pass box carries the refined box its regression started from (xywh), or None."""
+    import dataclasses
+
+    import numpy as np
+
+    from app.annotation.state import AnnotationManager
+    from app.storage import DataDir
+    from tests.app.test_debugger_units import HEADER, crafted_frames
+    from tracker_core.trace import write_trace
+
+    data = DataDir(tmp_path)
+    data.create()
+    run_id = "0123456789abcdef"
+    frames = crafted_frames(3)
+    frames[1] = dataclasses.replace(frames[1], tracked_box=np.array([50.0, 40.0, 20.0, 10.0]))
+    write_trace(data.trace_path(run_id), HEADER, frames)
+    got = AnnotationManager().passes(data, run_id)
+    assert got[frames[1].index].tracked_box == (40.0, 35.0, 20.0, 10.0)
+    assert got[frames[0].index].tracked_box is None
