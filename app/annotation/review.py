@@ -11,14 +11,16 @@ refined box, the confidence's drop below its running level, jumps, and more.
 **The score** of a pass's box is the larger of
 
 - a logistic model of "IoU < 0.5 with the truth" over the pass signals (:data:`WEIGHTS`,
-  :data:`BIAS`), fitted on data/train (``bench/review_signals.py``: of all signals, the
-  doubt, its recency and the size change against the keyframe; the others added no
-  held-out precision), and
+  :data:`BIAS`), fitted on data/train (``bench/review_signals.py``): the doubt, its
+  recency and the size against the keyframe. All signals together rank single frames a
+  little better held out, mostly through ones that grow along a pass (doubtful frames so
+  far), which put a wrong stretch's later frames before its start; and
 - the tracker's own word (:func:`_tracker_says`, the list's rule before the model): a
   failure 1.0, a re-detection 0.8, a confidence ``c`` below the threshold ``0.5 + 0.5
   (threshold - c) / threshold``, a jump (the centre moved more than half the box's size
   or its area changed more than 1.5x from the frame before) 0.6. It keeps the frame where
-  the tracker first failed on top, which on data/train is where the box went wrong first.
+  the tracker first failed on top: on data/train that brings the list nearer to where
+  the box first went wrong than the model alone (``bench/review_signals.py``'s walk).
 
 A frame's score is that of the pass whose box the track shows. Where both passes reached
 it and agree (``merged``) both would have to be wrong: the lower score. Where they
@@ -227,12 +229,15 @@ def _pass_scores(
     signals behind it; a forward box belongs to the pass of the keyframe before it, a
     backward one to the pass of the keyframe after it."""
     by_start: dict[int, dict[int, PassBox]] = {}
+    key_set = set(keys)
     for f, p in boxes.items():
+        if f in key_set:
+            continue
         i = bisect.bisect_left(keys, f)
         start = (
             (keys[i - 1] if i > 0 else None) if step > 0 else (keys[i] if i < len(keys) else None)
         )
-        if start is None or start == f:
+        if start is None:
             continue
         by_start.setdefault(start, {})[f] = p
     out: dict[int, tuple[float, list[str]]] = {}
