@@ -123,6 +123,14 @@ class TrackerParams:
     # the Confidence-Net scores everything ~0 and re-detection cannot recover; >1 updates
     # on the first failed frame of a streak and then once every this many.
     failure_update_gap: int = 1
+    # ours (issue 12 round 8): this share of every online update's batches (transformation
+    # samples, positives, the negatives' pool) is drawn from the boxes that were given, not
+    # estimated: the first frame's samples (and learn_keyframes' boxes), kept whole for the
+    # whole sequence. Otherwise they fade: the first frame's samples are thinned to
+    # ``long_memory_keep`` after 20 frames and are ~1 % of a long memory after 100, while
+    # wrong boxes (an occluder, a passer-by) enter the memories as positives. 0: py-MDNet
+    # (every row drawn from the memory alike).
+    anchor_share: float = 0.0
     # ours (speed): >0 trains every online update on a second thread, on a copy of conv4-fc9,
     # while tracking goes on with the current weights; a periodic update's weights take over
     # this many frames after its memory was collected, a failure update's on the next frame
@@ -211,6 +219,8 @@ class TrackerParams:
             raise ValueError("update_lag must be >= 0")
         if self.failure_update_gap < 1:
             raise ValueError("failure_update_gap must be >= 1")
+        if not 0.0 <= self.anchor_share < 1.0:
+            raise ValueError("anchor_share must be in [0, 1)")
         if self.hard_negative_rescore < 1 or self.init_hard_negative_rescore < 1:
             raise ValueError("hard_negative_rescore and init_hard_negative_rescore must be >= 1")
 

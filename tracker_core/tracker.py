@@ -150,6 +150,8 @@ class TIMRTracker:
         # the regression's samples come from their own stream: without feedback, a run with
         # the regression tracks exactly as one without (only the reported boxes differ)
         self._regression_rng = np.random.default_rng((seed, 1))
+        # the given boxes' samples (the first frame's, learn_keyframes'): anchor_share
+        self._anchors: list[FrameSamples] = []
         self._memories = Memories(
             self.params.short_memory_frames,
             self.params.long_memory_frames,
@@ -292,6 +294,7 @@ class TIMRTracker:
             negatives=data.negatives[: p.init_memory_negatives].half(),
         )
         self._memories.push(keep)
+        self._anchors = [keep]
         t0, feat_before = time.perf_counter(), ff.seconds
         self._regressor = self._fit_regressor(ff, target)
         t_regress = time.perf_counter() - t0 - (ff.seconds - feat_before)
@@ -360,15 +363,15 @@ class TIMRTracker:
                 p.init_memory_positives,
                 p.init_memory_negatives,
             )
-            self._memories.long.push(
-                FrameSamples(
-                    index=self._frame_index,
-                    transform_features=data.transform_features.half(),
-                    transform_labels=data.transform_labels,
-                    positives=data.positives.half(),
-                    negatives=data.negatives[: p.init_memory_negatives].half(),
-                )
+            given = FrameSamples(
+                index=self._frame_index,
+                transform_features=data.transform_features.half(),
+                transform_labels=data.transform_labels,
+                positives=data.positives.half(),
+                negatives=data.negatives[: p.init_memory_negatives].half(),
             )
+            self._memories.long.push(given)
+            self._anchors.append(given)
         frames = self._memories.long.frames()
         n = p.update_iterations if iterations is None else iterations
         draws = self._plan(sample_counts(frames), n, p.transform_batch)
@@ -736,7 +739,11 @@ class TIMRTracker:
         p = self.params
         short = reason == "failure"
         frames = (self._memories.short if short else self._memories.long).frames()
-        draws = self._plan(sample_counts(frames), p.update_iterations, p.transform_batch)
+        anchors = (0, 0, 0)
+        if p.anchor_share:  # the given boxes' rows first, then the memory's
+            anchors = sample_counts(tuple(self._anchors))
+            frames = (*self._anchors, *frames)
+        draws = self._plan(sample_counts(frames), p.update_iterations, p.transform_batch, anchors)
         memory = "short" if short else "long"
 
         def train() -> UpdateTrace:
@@ -753,10 +760,15 @@ class TIMRTracker:
         return None
 
     def _plan(
-        self, counts: tuple[int, int, int], iterations: int, transform_batch: int
+        self,
+        counts: tuple[int, int, int],
+        iterations: int,
+        transform_batch: int,
+        anchors: tuple[int, int, int] = (0, 0, 0),
     ) -> list[_Draw]:
-        """Each iteration's rows: transformation samples, positives, negatives' pool."""
-        return [self._draw_batch(*counts, transform_batch) for _ in range(iterations)]
+        """Each iteration's rows: transformation samples, positives, negatives' pool
+        (``anchors``: how many rows of each come first from the given boxes)."""
+        return [self._draw_batch(counts, transform_batch, anchors) for _ in range(iterations)]
 
     def _train(
         self,
@@ -823,18 +835,33 @@ class TIMRTracker:
             seconds=time.perf_counter() - t0,
         )
 
-    def _draw_batch(self, n_t: int, n_pos: int, n_neg: int, transform_batch: int) -> _Draw:
+    def _draw_batch(
+        self, counts: tuple[int, int, int], transform_batch: int, anchors: tuple[int, int, int]
+    ) -> _Draw:
         """Indices of one iteration: transformation samples, positives, negatives' pool."""
         p = self.params
-        rng = self._rng
+        n_t, n_pos, n_neg = counts
+        a_t, a_pos, a_neg = anchors
         if n_t == 0 or n_pos == 0 or n_neg == 0:
             empty = torch.empty(0, dtype=torch.int64)
             return empty, empty, empty
         half = p.confidence_batch // 2
-        ti = torch.from_numpy(rng.choice(n_t, min(transform_batch, n_t), replace=False))
-        pi = torch.from_numpy(rng.choice(n_pos, half, replace=n_pos < half))
-        pool = torch.from_numpy(rng.choice(n_neg, min(p.hard_negative_pool, n_neg), replace=False))
+        ti = self._rows(n_t, a_t, min(transform_batch, n_t), replace=False)
+        pi = self._rows(n_pos, a_pos, half, replace=n_pos < half)
+        pool = self._rows(n_neg, a_neg, min(p.hard_negative_pool, n_neg), replace=False)
         return ti, pi, pool
+
+    def _rows(self, n: int, anchored: int, k: int, replace: bool) -> torch.Tensor:
+        """``k`` of ``n`` rows; with ``anchor_share``, that share of them from the first
+        ``anchored`` rows (the given boxes' samples) and the rest from the others."""
+        rng = self._rng
+        share = self.params.anchor_share
+        if not share or not anchored or anchored >= n:
+            return torch.from_numpy(rng.choice(n, k, replace=replace))
+        k_a, rest = round(share * k), n - anchored
+        given = rng.choice(anchored, k_a, replace=replace or anchored < k_a)
+        others = anchored + rng.choice(rest, k - k_a, replace=replace or rest < k - k_a)
+        return torch.from_numpy(np.concatenate([given, others]))
 
 
 def _revisits(box: np.ndarray, visited: list[np.ndarray], sigma: float) -> bool:

@@ -6,8 +6,10 @@ import dataclasses
 
 import numpy as np
 import pytest
+import torch
 
 from tracker_core.boxes import Box, iou_cxcywh, xywh_to_cxcywh
+from tracker_core.memory import sample_counts
 from tracker_core.network import ModelConfig, TIMRNet
 from tracker_core.params import TrackerParams
 from tracker_core.runner import create_tracker, track_sequence
@@ -177,6 +179,53 @@ def test_hard_negatives_are_scored_once_per_rescore_period(
     assert (
         np.isfinite(update.transform_losses).all() and np.isfinite(update.confidence_losses).all()
     )
+
+
+def test_anchor_share_draws_that_share_of_every_update_from_the_given_boxes(easy):
+    """The first frame's samples come first in an update's rows; ``anchor_share`` of each
+    batch's transformation samples, positives and negatives' pool are theirs."""
+    params = dataclasses.replace(FAST, init_iterations=3, anchor_share=0.25, update_lag=0)
+    tracker = create_tracker("mt", None, 0, params).tracker
+    tracker.initialize(easy.frames[0], Box.from_xywh(*easy.groundtruth[0]))
+    given = tracker._anchors[0]
+    assert given.index == 0 and len(given.positives) == params.init_memory_positives
+    for frame in easy.frames[1:4]:
+        tracker.track(frame)
+    planned = []
+    plan = tracker._plan
+
+    def recording(counts, iterations, transform_batch, anchors=(0, 0, 0)):
+        draws = plan(counts, iterations, transform_batch, anchors)
+        planned.append((counts, anchors, draws))
+        return draws
+
+    tracker._plan = recording
+    update = tracker._update("failure", 4)
+    assert update is not None and update.memory == "short"
+    (counts, anchors, draws) = planned[0]
+    a_t, a_pos, a_neg = anchors
+    assert anchors == (len(given.transform_features), len(given.positives), len(given.negatives))
+    memory = tracker._memories.short.collect()  # the first frame is there as well
+    assert counts == (
+        a_t + len(memory.transform_features),
+        a_pos + len(memory.positives),
+        a_neg + len(memory.negatives),
+    )
+    for ti, pi, pool in draws:
+        for rows, anchored in ((ti, a_t), (pi, a_pos), (pool, a_neg)):
+            k = round(0.25 * len(rows))
+            assert (rows[:k] < anchored).all() and (rows[k:] >= anchored).all()
+
+
+def test_without_anchor_share_updates_draw_from_the_memory_alone(initialised):
+    tracker = initialised
+    counts = sample_counts(tracker._memories.long.frames())
+    state = tracker._rng.bit_generator.state
+    with_default = tracker._plan(counts, 2, 81)
+    tracker._rng.bit_generator.state = state
+    explicit = tracker._plan(counts, 2, 81, anchors=(5, 5, 5))  # ignored: the share is 0
+    for a, b in zip(with_default, explicit, strict=True):
+        assert all(torch.equal(x, y) for x, y in zip(a, b, strict=True))
 
 
 @pytest.mark.parametrize("field", ["hard_negative_rescore", "init_hard_negative_rescore"])
