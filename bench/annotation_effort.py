@@ -3,7 +3,7 @@ track, driving a real TIMR Studio server over its REST API only.
 
     .venv/bin/python bench/annotation_effort.py --root DIR [--root DIR ...]
         [--workflows forward,segments,interpolate,csrt,review] [--seeds N]
-        [--sequences A,B] [--url URL] [--fast-tracker] [--json OUT]
+        [--sequences A,B] [--url URL] [--fast-tracker] [--set KEY=VALUE] [--json OUT]
 
 Sequences with ground truth are found under each ``--root`` (any layout
 :func:`tracker_core.datasets.find_sequences` reads: OTB, GOT-10k, ...). Each is uploaded as
@@ -38,7 +38,9 @@ not run to the end of the video after each correction. Workflows:
 ``--learn-keyframes N`` sets how many other keyframes each TIMR run learns from (0: off;
 results named ``WORKFLOW+kfN``; without it the server's default); ``--fallback on|off``
 the interpolation of a segment's untrusted stretches (``app.annotation.merge``; results
-named ``WORKFLOW+fb1`` / ``+fb0``; without it the server's default).
+named ``WORKFLOW+fb1`` / ``+fb0``; without it the server's default); ``--set KEY=VALUE``
+(repeatable) a TrackerParams field for the TIMR runs of the server it starts (results
+named ``WORKFLOW+KEY=VALUE``).
 
 ``interpolate`` and ``csrt`` are deterministic and run once (seed 0); the TIMR workflows
 run once per seed. Results are written to ``--json`` after every sequence (a partial run
@@ -77,7 +79,9 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 from bench._server import Server  # noqa: E402
+from tests.clips import FAST_PARAMS  # noqa: E402
 from tracker_core.datasets import ImageFolderFrames, Sequence, find_sequences  # noqa: E402
+from tracker_core.params import TrackerParams, with_overrides  # noqa: E402
 
 WORKFLOWS = ("forward", "segments", "interpolate", "csrt", "review")
 DETERMINISTIC = ("interpolate", "csrt")
@@ -88,8 +92,14 @@ POLL = 0.5  # seconds between polls of a live track (each one costs the server a
 
 
 @contextmanager
-def own_server(fast: bool, log_path: Path | None = None) -> Iterator[str]:
-    """A fresh server in a subprocess (its own data dir, one worker); yields its base URL."""
+def own_server(
+    fast: bool, log_path: Path | None = None, overrides: Mapping[str, Any] | None = None
+) -> Iterator[str]:
+    """A fresh server in a subprocess (its own data dir, one worker); yields its base URL.
+    ``overrides``: TrackerParams fields its TIMR runs change (on top of ``fast``'s)."""
+    extra: dict[str, Any] = {}
+    if overrides:
+        extra["tracker_params"] = {**(FAST_PARAMS if fast else {}), **overrides}
     with (
         tempfile.TemporaryDirectory(prefix="timr-effort-") as tmp,
         open(log_path or os.devnull, "w") as log,
@@ -100,12 +110,21 @@ def own_server(fast: bool, log_path: Path | None = None) -> Iterator[str]:
             concurrency=1,
             viser_port=0,
             max_upload_bytes=2000 * 1024 * 1024,
+            **extra,
         ) as server,
     ):
         yield server.base
 
 
 # --------------------------------------------------------------------------- helpers
+
+
+def tracker_overrides(items: list[str]) -> dict[str, Any]:
+    """``--set KEY=VALUE`` items -> the TrackerParams fields they change, typed and checked
+    (``tracker_core.params.with_overrides``), in the order given."""
+    params = with_overrides(TrackerParams(), items)
+    keys = dict.fromkeys(item.partition("=")[0].strip().replace("-", "_") for item in items)
+    return {k: getattr(params, k) for k in keys}
 
 
 def iou(a: Any, b: Any) -> float:
@@ -796,6 +815,15 @@ def main(argv: list[str] | None = None) -> int:
         "server's); the results are then named WORKFLOW+fb1 / +fb0",
     )
     p.add_argument(
+        "--set",
+        action="append",
+        default=[],
+        metavar="KEY=VALUE",
+        help="a TIMR tracker parameter (tracker_core.params.TrackerParams) for the server "
+        "this script starts; repeatable; the TIMR workflows' results are then named "
+        "WORKFLOW+KEY=VALUE",
+    )
+    p.add_argument(
         "--dump",
         type=Path,
         default=None,
@@ -833,6 +861,12 @@ def main(argv: list[str] | None = None) -> int:
         if args.json:
             args.json.write_text(json.dumps(result, indent=1))
         return 0
+    try:
+        overrides = tracker_overrides(args.set)
+    except ValueError as e:
+        p.error(str(e))
+    if overrides and args.url:
+        p.error("--set configures the server this script starts: not with --url")
     workflows = [w.strip() for w in args.workflows.split(",") if w.strip()]
     unknown = sorted(set(workflows) - set(WORKFLOWS))
     if unknown:
@@ -853,6 +887,7 @@ def main(argv: list[str] | None = None) -> int:
     meta = {
         "commit": _git_commit(),
         "tracker": "fast (tests/clips.py FAST)" if args.fast_tracker else "TrackerParams()",
+        "tracker_overrides": overrides,
         "iou_threshold": IOU_OK,
         "review_budget_per_100": args.review_budget,
         "first_box_counts": True,
@@ -871,7 +906,7 @@ def main(argv: list[str] | None = None) -> int:
         if args.url:
             yield args.url
         else:
-            with own_server(args.fast_tracker, args.server_log) as url:
+            with own_server(args.fast_tracker, args.server_log, overrides) as url:
                 yield url
 
     with server() as url:
@@ -888,6 +923,8 @@ def main(argv: list[str] | None = None) -> int:
                     key += f"+kf{args.learn_keyframes}"
                 if args.fallback is not None and wf in ("segments", "csrt", "review"):
                     key += "+fb1" if args.fallback == "on" else "+fb0"
+                if wf in ("forward", "segments", "review"):
+                    key += "".join(f"+{k}={v}" for k, v in overrides.items())
                 entry = results.setdefault(key, {}).setdefault(
                     seq.name, {"frames": len(valid_gt(np.asarray(seq.groundtruth))), "runs": []}
                 )

@@ -9,6 +9,7 @@ from pathlib import Path
 
 import cv2
 import numpy as np
+import pytest
 
 from tests.clips import easy_clip
 
@@ -73,6 +74,29 @@ def test_annotator_end_to_end_against_a_real_server(tmp_path):
     assert wfs["forward"]["frames_tracked"] >= len(gt)
     # the server cleaned up after each sequence: nothing is left behind to interfere
     assert body["commit"] is None or len(body["commit"]) == 40
+
+
+def test_set_overrides_are_typed_checked_and_name_the_tracker_workflows(tmp_path):
+    bench = _bench()
+    assert bench.tracker_overrides(["anchor-share=0.25", "proposals=32"]) == {
+        "anchor_share": 0.25,
+        "proposals": 32,
+    }
+    with pytest.raises(ValueError, match="expected KEY=VALUE"):
+        bench.tracker_overrides(["nope=1"])
+    with pytest.raises(ValueError, match="takes a int"):
+        bench.tracker_overrides(["proposals=many"])
+    root = tmp_path / "seqs"
+    _otb_folder(root, "Synth", 12, seed=6)
+    out = tmp_path / "effort.json"
+    args = ["--root", str(root), "--fast-tracker", "--json", str(out)]
+    rc = bench.main([*args, "--workflows", "segments,interpolate", "--set", "anchor_share=0.25"])
+    assert rc == 0
+    body = json.loads(out.read_text())
+    assert set(body["workflows"]) == {"segments+anchor_share=0.25", "interpolate"}
+    assert body["tracker_overrides"] == {"anchor_share": 0.25}
+    with pytest.raises(SystemExit):  # a running server's settings are not this script's
+        bench.main([*args, "--url", "http://127.0.0.1:9", "--set", "anchor_share=0.25"])
 
 
 def test_dump_and_replay_reproduce_every_state(tmp_path):
