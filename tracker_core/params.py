@@ -32,6 +32,12 @@ class TrackerParams:
     unconverged_fallback: bool = True
     # --- confidence and re-detection (3.5.5)
     confidence_threshold: float = 0.5  # failure when q <= 0.5
+    # ours (issue 12 round 8): an accepted frame's samples enter the memories only when its
+    # confidence is above this too (the thesis, py-MDNet: above ``confidence_threshold``).
+    # A frame accepted at 0.56 whose box has slid onto the pole the target is passing
+    # (data/train Jogging.2) is remembered as a positive, and the failure updates that
+    # follow train on it until the target, reappearing, scores 0.
+    memory_threshold: float = 0.5
     n_candidates: int = 256  # re-detection candidates
     candidate_trans: float = 0.6  # py-MDNet: gaussian, trans 0.6 x mean(w, h)
     candidate_scale: float = 1.05  # py-MDNet: scale factor 1.05
@@ -201,6 +207,8 @@ class TrackerParams:
             raise ValueError("max_iter must be >= 1")
         if not 0.0 < self.confidence_threshold < 1.0:
             raise ValueError("confidence_threshold must be in (0, 1)")
+        if not 0.0 < self.memory_threshold < 1.0:
+            raise ValueError("memory_threshold must be in (0, 1)")
         if self.proposals < 0 or (self.proposals and not 1 <= self.proposal_top <= self.proposals):
             raise ValueError("proposals must be >= 0 and 1 <= proposal_top <= proposals")
         if not 0.0 <= self.candidate_size_anchor <= 1.0:

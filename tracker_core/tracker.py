@@ -455,10 +455,10 @@ class TIMRTracker:
         t0 = time.perf_counter()
         if conf > p.confidence_threshold:
             self._trans = p.candidate_trans
+        remember = max(p.confidence_threshold, p.memory_threshold)
+        if conf > remember:
             path = [] if unconverged else iterations  # a wandering path holds no positives
-            visited = np.array(
-                [it.box_in for it in path if it.confidence > p.confidence_threshold] + [box]
-            )
+            visited = np.array([it.box_in for it in path if it.confidence > remember] + [box])
             self._memories.push(self._draw_frame_samples(ff, box, visited, index))
         t_mem = time.perf_counter() - t0 - (ff.seconds - feat_refine)
         # Lines 17-19: re-detection.

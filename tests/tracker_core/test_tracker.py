@@ -217,6 +217,34 @@ def test_anchor_share_draws_that_share_of_every_update_from_the_given_boxes(easy
             assert (rows[:k] < anchored).all() and (rows[k:] >= anchored).all()
 
 
+@pytest.mark.parametrize("memory_threshold, remembered", [(0.5, True), (0.8, False)])
+def test_memory_threshold_accepts_a_frame_without_remembering_it(
+    easy, monkeypatch, memory_threshold, remembered
+):
+    params = dataclasses.replace(FAST, init_iterations=3, memory_threshold=memory_threshold)
+    tracker = create_tracker("mt", None, 0, params).tracker
+    tracker.initialize(easy.frames[0], Box.from_xywh(*easy.groundtruth[0]))
+    refine = tracker._refine
+
+    def middling(ff, start):  # the refinement ends at confidence 0.7
+        iterations, box, _, unconverged = refine(ff, start)
+        return iterations, box, 0.7, unconverged
+
+    monkeypatch.setattr(tracker, "_refine", middling)
+    before = len(tracker._memories.short)
+    ft = tracker.track(easy.frames[1])
+    assert not ft.failed and ft.redetection is None and ft.confidence == pytest.approx(0.7)
+    assert len(tracker._memories.short) == before + remembered
+
+
+@pytest.mark.parametrize(
+    "field, value", [("memory_threshold", 0.0), ("memory_threshold", 1.0), ("anchor_share", 1.0)]
+)
+def test_memory_threshold_and_anchor_share_are_checked(field, value):
+    with pytest.raises(ValueError, match=field):
+        TrackerParams(**{field: value})
+
+
 def test_without_anchor_share_updates_draw_from_the_memory_alone(initialised):
     tracker = initialised
     counts = sample_counts(tracker._memories.long.frames())
