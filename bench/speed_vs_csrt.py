@@ -40,7 +40,17 @@ from tracker_core.peers import make_peer
 from tracker_core.runner import create_tracker
 from tracker_core.trace import FrameTrace
 
-STAGES = ("features", "propose", "refine", "redetect", "memory", "regress", "update", "total")
+STAGES = (
+    "features",
+    "propose",
+    "refine",
+    "redetect",
+    "recheck",
+    "memory",
+    "regress",
+    "update",
+    "total",
+)
 TUNING = ("Dog1", "Toy", "person11", "Bird2", "Surfer", "boat1")
 
 

@@ -137,6 +137,26 @@ class TrackerParams:
     # wrong boxes (an occluder, a passer-by) enter the memories as positives. 0: py-MDNet
     # (every row drawn from the memory alike).
     anchor_share: float = 0.0
+    # ours (issue 12 round 9): a second opinion on accepted boxes from the model as the given
+    # boxes left it (after initialize / learn_keyframes; it never trains again). The online
+    # model can learn a distractor as the target and then score it 1.0 for hundreds of
+    # frames (data/train Jogging.2: a passer-by scores 1.0 from frame 88 to the end, while
+    # the first frame's model scores it ~0.25 and the real target, ~60 px away, ~0.95 and
+    # the online model scores the target 1.0 too). While the reference model scores the
+    # refined box below ``recheck_below``, every ``recheck_interval``-th such frame (the
+    # first one included) scores ``recheck_candidates`` boxes at the target's typical size,
+    # uniform within ``recheck_trans`` of its mean side around the box, with both models;
+    # the box moves to the candidate the reference scores highest among those the online
+    # model accepts, when the reference scores it at least ``recheck_accept`` and it lies
+    # elsewhere (IoU with the box < ``recheck_overlap``: one that overlaps confirms the box
+    # and the doubt starts over); that frame stores no samples. 0: off (the thesis; every
+    # track as before).
+    recheck_interval: int = 0
+    recheck_below: float = 0.5
+    recheck_accept: float = 0.8
+    recheck_candidates: int = 256
+    recheck_trans: float = 2.0
+    recheck_overlap: float = 0.3
     # ours (speed): >0 trains every online update on a second thread, on a copy of conv4-fc9,
     # while tracking goes on with the current weights; a periodic update's weights take over
     # this many frames after its memory was collected, a failure update's on the next frame
@@ -229,6 +249,14 @@ class TrackerParams:
             raise ValueError("failure_update_gap must be >= 1")
         if not 0.0 <= self.anchor_share < 1.0:
             raise ValueError("anchor_share must be in [0, 1)")
+        if self.recheck_interval < 0 or self.recheck_candidates < 1 or self.recheck_trans <= 0:
+            raise ValueError(
+                "recheck_interval must be >= 0, recheck_candidates >= 1, recheck_trans > 0"
+            )
+        if not all(0.0 < v < 1.0 for v in (self.recheck_below, self.recheck_accept)):
+            raise ValueError("recheck_below and recheck_accept must be in (0, 1)")
+        if not 0.0 < self.recheck_overlap <= 1.0:
+            raise ValueError("recheck_overlap must be in (0, 1]")
         if self.hard_negative_rescore < 1 or self.init_hard_negative_rescore < 1:
             raise ValueError("hard_negative_rescore and init_hard_negative_rescore must be >= 1")
 

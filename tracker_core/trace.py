@@ -90,6 +90,43 @@ class RedetectionTrace:
 
 
 @dataclass(frozen=True, slots=True)
+class RecheckTrace:
+    """A wide search scored by the online model and by the reference model (the one the
+    given boxes left; TrackerParams.recheck_interval), run because the reference doubted
+    the refined box."""
+
+    candidates: np.ndarray  # (K, 4) cxcywh, at the target's typical size
+    scores: np.ndarray  # (K,) float32 online Confidence-Net score
+    reference_scores: np.ndarray  # (K,) float32 the reference model's score
+    chosen: int  # the candidate the box moved to; -1: the box stayed
+    search_scale: float  # half-width of the search, in mean sides of the typical size
+    # the reference's best candidate overlaps the box (TrackerParams.recheck_overlap): the
+    # target is where the box is, and the doubt starts over
+    confirmed: bool = False
+
+    def to_json(self) -> dict[str, Any]:
+        return {
+            "candidates": self.candidates.tolist(),
+            "scores": self.scores.tolist(),
+            "reference_scores": self.reference_scores.tolist(),
+            "chosen": self.chosen,
+            "search_scale": self.search_scale,
+            "confirmed": self.confirmed,
+        }
+
+    @classmethod
+    def from_json(cls, d: dict[str, Any]) -> RecheckTrace:
+        return cls(
+            candidates=_f64(d["candidates"]).reshape(-1, 4),
+            scores=_f32(d["scores"]),
+            reference_scores=_f32(d["reference_scores"]),
+            chosen=int(d["chosen"]),
+            search_scale=float(d["search_scale"]),
+            confirmed=bool(d.get("confirmed", False)),
+        )
+
+
+@dataclass(frozen=True, slots=True)
 class UpdateTrace:
     """An online update of conv4-fc9 (Algorithm 1 lines 3, 20, 21)."""
 
@@ -129,6 +166,7 @@ class Timings:
     propose: float = 0.0  # scoring the candidate proposals (not their features)
     refine: float = 0.0  # head passes of the refinement loop
     redetect: float = 0.0
+    recheck: float = 0.0  # the reference model's score and its wide searches (recheck_interval)
     memory: float = 0.0  # drawing and storing samples
     regress: float = 0.0  # box regression: fitting it (first frame), applying it (later)
     update: float = 0.0  # the frame's own wait for an update (training on this thread, or a join)
@@ -161,6 +199,11 @@ class FrameTrace:
     # where the search started instead of ``start_box``: the last box moved by the
     # target's velocity (TrackerParams.motion_prior); None: it started at ``start_box``
     predicted_box: np.ndarray | None = None
+    # the reference model's score of the refined box (TrackerParams.recheck_interval; None
+    # when off, or on a frame whose refinement failed)
+    reference_confidence: float | None = None
+    # the wide search that doubt started, and where it moved the box (None: none ran)
+    recheck: RecheckTrace | None = None
 
     @property
     def n_iterations(self) -> int:
@@ -190,6 +233,8 @@ class FrameTrace:
             "unconverged": self.unconverged,
             "tracked_box": None if self.tracked_box is None else self.tracked_box.tolist(),
             "predicted_box": None if self.predicted_box is None else self.predicted_box.tolist(),
+            "reference_confidence": self.reference_confidence,
+            "recheck": None if self.recheck is None else self.recheck.to_json(),
         }
 
     @classmethod
@@ -212,6 +257,10 @@ class FrameTrace:
             unconverged=bool(d.get("unconverged", False)),
             tracked_box=None if d.get("tracked_box") is None else _f64(d["tracked_box"]),
             predicted_box=None if d.get("predicted_box") is None else _f64(d["predicted_box"]),
+            reference_confidence=None
+            if d.get("reference_confidence") is None
+            else float(d["reference_confidence"]),
+            recheck=None if d.get("recheck") is None else RecheckTrace.from_json(d["recheck"]),
         )
 
 

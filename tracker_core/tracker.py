@@ -53,7 +53,7 @@ import torch.nn.functional as F
 from tracker_core import actions as act
 from tracker_core import regression, sampling
 from tracker_core.backbones import FeatureMaps
-from tracker_core.boxes import Box, clip_cxcywh
+from tracker_core.boxes import Box, clip_cxcywh, iou_cxcywh
 from tracker_core.memory import FrameSamples, Memories, SampleSet, collect, sample_counts
 from tracker_core.network import TIMRNet
 from tracker_core.params import TrackerParams
@@ -61,6 +61,7 @@ from tracker_core.patches import SearchRegion, as_rgb, region_around
 from tracker_core.trace import (
     FrameTrace,
     IterationTrace,
+    RecheckTrace,
     RedetectionTrace,
     Timings,
     UpdateReason,
@@ -152,6 +153,12 @@ class TIMRTracker:
         self._regression_rng = np.random.default_rng((seed, 1))
         # the given boxes' samples (the first frame's, learn_keyframes'): anchor_share
         self._anchors: list[FrameSamples] = []
+        # recheck_interval: the model as the given boxes left it (never trained again), the
+        # wide searches' own random stream (a run tracks as one without until a box moves),
+        # and how many accepted frames in a row it has doubted
+        self._reference: TIMRNet | None = None
+        self._recheck_rng = np.random.default_rng((seed, 2))
+        self._doubt_streak = 0
         self._memories = Memories(
             self.params.short_memory_frames,
             self.params.long_memory_frames,
@@ -286,6 +293,7 @@ class TIMRTracker:
             p.init_hard_negative_rescore,
         )
         self._publish()
+        self._keep_reference()
         keep = FrameSamples(
             index=index,
             transform_features=data.transform_features[: p.transform_batch].half(),
@@ -379,7 +387,15 @@ class TIMRTracker:
             collect(frames), draws, self._init_opt, "first_frame", "long", p.hard_negative_rescore
         )
         self._publish()
+        self._keep_reference()
         return dataclasses.replace(trace, seconds=time.perf_counter() - t0)
+
+    def _keep_reference(self) -> None:
+        """The reference model of ``recheck_interval``: a copy of the weights the given boxes
+        just trained (it shares the frozen trunk)."""
+        self._doubt_streak = 0
+        if self.params.recheck_interval:
+            self._reference = _training_copy(self.net)
 
     def _given_box_samples(
         self, ff: _FrameFeatures, target: np.ndarray, n_transform: int, n_pos: int, n_neg: int
@@ -451,12 +467,21 @@ class TIMRTracker:
             proposals.scores[proposals.chosen] = iterations[0].confidence
         t_refine = time.perf_counter() - t0 - (ff.seconds - feat_propose)
         feat_refine = ff.seconds
-        # Lines 12-16: accept and remember.
+        # Ours: the reference model's word on an accepted box, and a wide search on its doubt.
+        t0 = time.perf_counter()
+        feat_before = ff.seconds
+        reference, recheck = self._doubt(ff, box, conf)
+        moved = recheck is not None and recheck.chosen >= 0
+        if moved:
+            assert recheck is not None
+            box, conf = recheck.candidates[recheck.chosen], float(recheck.scores[recheck.chosen])
+        t_recheck = time.perf_counter() - t0 - (ff.seconds - feat_before)
+        # Lines 12-16: accept and remember (not a box the recheck just moved: it is a guess).
         t0 = time.perf_counter()
         if conf > p.confidence_threshold:
             self._trans = p.candidate_trans
         remember = max(p.confidence_threshold, p.memory_threshold)
-        if conf > remember:
+        if conf > remember and not moved:
             path = [] if unconverged else iterations  # a wandering path holds no positives
             visited = np.array([it.box_in for it in path if it.confidence > remember] + [box])
             self._memories.push(self._draw_frame_samples(ff, box, visited, index))
@@ -479,7 +504,7 @@ class TIMRTracker:
         failed = conf <= p.confidence_threshold
         result = box
         t0, feat_before = time.perf_counter(), ff.seconds
-        self._follow(box, failed, redetection is not None)
+        self._follow(box, failed, redetection is not None or moved)
         if not failed:
             self._failure_streak = 0
             self._add_size(box)
@@ -520,11 +545,14 @@ class TIMRTracker:
             proposals=proposals,
             unconverged=unconverged,
             predicted_box=None if predicted is start else predicted.copy(),
+            reference_confidence=reference,
+            recheck=recheck,
             timings=Timings(
                 features=ff.seconds,
                 propose=t_propose,
                 refine=t_refine,
                 redetect=t_redetect,
+                recheck=t_recheck,
                 memory=t_mem,
                 update=t_update,
                 regress=t_regress,
@@ -700,6 +728,64 @@ class TIMRTracker:
             scores=np.append(scores.numpy(), np.nan).astype(np.float32),
             chosen=len(cand),
             search_scale=p.proposal_trans,
+        )
+
+    def _doubt(
+        self, ff: _FrameFeatures, box: np.ndarray, conf: float
+    ) -> tuple[float | None, RecheckTrace | None]:
+        """``recheck_interval``: the reference model's score of an accepted refined box, and
+        the wide search its doubt starts (on the first doubted frame of a streak, then on
+        every ``recheck_interval``-th); -> (score or None, search or None)."""
+        p = self.params
+        if self._reference is None or conf <= p.confidence_threshold:
+            return None, None
+        _, ref = self._score(self._features(ff, box), self._reference)
+        reference = float(ref[0])
+        if reference >= p.recheck_below:
+            self._doubt_streak = 0
+            return reference, None
+        self._doubt_streak += 1
+        if (self._doubt_streak - 1) % p.recheck_interval:
+            return reference, None
+        recheck = self._recheck(ff, box)
+        if recheck.chosen < 0 and recheck.confirmed:
+            self._doubt_streak = 0  # the reference found the target where the box is
+        return reference, recheck
+
+    def _recheck(self, ff: _FrameFeatures, box: np.ndarray) -> RecheckTrace:
+        """Score boxes at the target's typical size around ``box`` with both models; choose
+        the one the reference scores highest among those the online model accepts, if the
+        reference accepts it at ``recheck_accept`` and it lies elsewhere (IoU with ``box``
+        below ``recheck_overlap``; one that overlaps confirms the box)."""
+        p = self.params
+        w, h = self._frame_size
+        typical = np.concatenate([box[:2], np.median(np.array(self._sizes), axis=0)])
+        cand = sampling.uniform_samples(
+            self._recheck_rng, typical, p.recheck_candidates, p.recheck_trans, p.candidate_scale
+        )
+        cand = clip_cxcywh(np.vstack([typical[None], cand]), w, h)
+        # its own region at the typical size's scale (the frame's regions stay as they were,
+        # so the samples this frame stores do not depend on the search); candidates beyond
+        # its capped size would read the map's border and are left out
+        wide = _FrameFeatures(ff.frame, typical, [])
+        region, _ = self._new_region(wide, cand, p.max_region_px)
+        cand = cand[region.covers(cand, tolerance=0.5, cell_stride=p.cell_stride)]
+        feats = self._features(wide, cand)
+        ff.seconds += wide.seconds
+        _, live = self._score(feats)
+        assert self._reference is not None
+        _, ref = self._score(feats, self._reference)
+        ranked = torch.where(live > p.confidence_threshold, ref, torch.full_like(ref, -1.0))
+        best = int(ranked.argmax())
+        found = float(ranked[best]) >= p.recheck_accept
+        here = found and float(iou_cxcywh(cand[best : best + 1], box[None])[0]) >= p.recheck_overlap
+        return RecheckTrace(
+            candidates=cand,
+            scores=live.numpy().astype(np.float32),
+            reference_scores=ref.numpy().astype(np.float32),
+            chosen=best if found and not here else -1,
+            search_scale=p.recheck_trans,
+            confirmed=here,
         )
 
     def _redetect(self, ff: _FrameFeatures, around: np.ndarray) -> RedetectionTrace:

@@ -575,3 +575,141 @@ def test_velocity_averages_clipped_steps_of_accepted_frames():
     tracker._follow(np.array([300.0, 300.0, 20.0, 20.0]), failed=False, redetected=True)
     assert not tracker._velocity.any()  # a re-detection's jump is no motion ...
     np.testing.assert_array_equal(tracker._last_centre, [300.0, 300.0])  # ... but a start
+
+
+# ---------------------------------------------------------------- recheck_interval
+def _rechecking(easy, monkeypatch, reference_score, interval: int = 1, online=None, **changes):
+    """A tracker with rechecks on, after its first frame, whose reference model scores every
+    box ``reference_score(boxes) -> (N,) array``; the online model scores as it does, or
+    ``online(boxes, conf) -> conf``."""
+    params = dataclasses.replace(FAST, init_iterations=3, recheck_interval=interval, **changes)
+    tracker = create_tracker("mt", None, 0, params).tracker
+    tracker.initialize(easy.frames[0], Box.from_xywh(*easy.groundtruth[0]))
+    assert tracker._reference is not None and tracker._reference is not tracker.net
+    boxes_of: dict[int, np.ndarray] = {}
+    features, score = tracker._features, tracker._score
+
+    def recording(ff, boxes):
+        feats = features(ff, boxes)
+        boxes_of[id(feats)] = np.asarray(boxes, dtype=np.float64).reshape(-1, 4)
+        return feats
+
+    def scored(feats, net=None):
+        probs, conf = score(feats, net)
+        boxes = boxes_of[id(feats)]
+        if net is tracker._reference:
+            conf = torch.as_tensor(reference_score(boxes), dtype=torch.float32)
+        elif online is not None:
+            conf = torch.as_tensor(online(boxes, conf.numpy()), dtype=torch.float32)
+        return probs, conf
+
+    monkeypatch.setattr(tracker, "_features", recording)
+    monkeypatch.setattr(tracker, "_score", scored)
+    return tracker
+
+
+def test_without_rechecks_there_is_no_reference_and_the_trace_says_nothing(runs):
+    assert all(f.reference_confidence is None and f.recheck is None for f in runs["mt"])
+
+
+def test_a_reference_that_agrees_changes_no_box(easy, monkeypatch):
+    """Rechecks draw from their own stream and none runs while the reference accepts: the
+    boxes are those of a run without them."""
+    tracker = _rechecking(easy, monkeypatch, lambda b: np.full(len(b), 0.9))
+    plain = create_tracker("mt", None, 0, dataclasses.replace(FAST, init_iterations=3)).tracker
+    plain.initialize(easy.frames[0], Box.from_xywh(*easy.groundtruth[0]))
+    for i in range(1, 8):
+        a, b = tracker.track(easy.frames[i], i), plain.track(easy.frames[i], i)
+        np.testing.assert_array_equal(a.box, b.box)
+        assert a.recheck is None
+        assert a.failed or a.reference_confidence == pytest.approx(0.9)
+
+
+def test_doubt_searches_on_its_first_frame_and_then_every_interval(easy, monkeypatch):
+    tracker = _rechecking(easy, monkeypatch, lambda b: np.full(len(b), 0.1), interval=3)
+    searched = [tracker.track(easy.frames[i], i).recheck is not None for i in range(1, 9)]
+    assert searched == [True, False, False, True, False, False, True, False]
+
+
+def test_recheck_moves_to_what_both_models_accept_and_the_reference_prefers(easy, monkeypatch):
+    """The online model accepts the target and a look-alike 1.7 sides away; the reference
+    accepts only the look-alike: the box moves there and the frame stores nothing."""
+    gt = xywh_to_cxcywh(easy.groundtruth)
+    side = gt[1, 2:].mean()
+    h, w = easy.frames[1].shape[:2]
+    toward_middle = np.sign(np.array([w / 2, h / 2]) - gt[1, :2])
+    elsewhere = gt[1, :2] + toward_middle * np.array([1.5, 0.8]) * side
+
+    def near(boxes, point, radius):
+        return np.hypot(*(boxes[:, :2] - point).T) < radius * side
+
+    def reference(boxes):
+        d = np.hypot(*(boxes[:, :2] - elsewhere).T) / side
+        return np.exp(-(d**2) / 0.5)
+
+    def online(boxes, conf):  # the look-alike scores as the target does
+        return np.where(near(boxes, elsewhere, 0.5), 0.9, conf)
+
+    tracker = _rechecking(easy, monkeypatch, reference, online=online, bbox_regression_samples=0)
+    before = len(tracker._memories.short)
+    sizes = np.array(tracker._sizes)
+    ft = tracker.track(easy.frames[1], 1)
+    rc = ft.recheck
+    assert rc is not None and ft.reference_confidence is not None
+    assert ft.reference_confidence < 0.5
+    typical = np.median(sizes, axis=0)
+    np.testing.assert_allclose(rc.candidates[0, 2:], typical)
+    ratio = rc.candidates[:, 2:] / typical
+    inside = (rc.candidates[:, :2] - rc.candidates[:, 2:] / 2 > 0).all(axis=1)
+    np.testing.assert_allclose(ratio[inside, 0], ratio[inside, 1])
+    assert (ratio[inside] >= 1 / 1.05 - 1e-9).all() and (ratio[inside] <= 1.05 + 1e-9).all()
+    offsets = np.abs(rc.candidates[:, :2] - ft.iterations[-1].box_in[:2]) / side
+    assert offsets.max() <= 2.0 * 1.05 + 0.05
+    accepted = rc.scores > 0.5
+    expected = int(np.argmax(np.where(accepted, rc.reference_scores, -1.0)))
+    assert accepted[expected] and rc.reference_scores[expected] >= 0.8
+    assert rc.chosen == expected and near(rc.candidates[expected : expected + 1], elsewhere, 0.5)
+    np.testing.assert_array_equal(ft.box, rc.candidates[expected])
+    assert ft.confidence == pytest.approx(float(rc.scores[expected]))
+    assert not ft.failed and len(tracker._memories.short) == before  # a moved box stores nothing
+    back = type(ft).from_json(ft.to_json())
+    assert back.recheck is not None and back.recheck.chosen == rc.chosen
+    np.testing.assert_array_equal(back.recheck.reference_scores, rc.reference_scores)
+    assert back.reference_confidence == ft.reference_confidence
+
+
+def test_a_reference_that_finds_the_target_at_the_box_confirms_it(easy, monkeypatch):
+    """The reference doubts the refined box but accepts a candidate overlapping it: the box
+    stays, the frame stores its samples, and the doubt starts over (a search next frame)."""
+    side = xywh_to_cxcywh(easy.groundtruth)[0, 2:].mean()
+    refined: list[np.ndarray] = []
+
+    def reference(boxes):  # accepts boxes 0.1-0.4 sides off the refined box, not the box
+        if len(boxes) == 1:
+            refined.append(boxes[0])
+        d = np.hypot(*(boxes[:, :2] - refined[-1][:2]).T) / side
+        return np.where((d > 0.1) & (d < 0.4), 0.95, 0.1)
+
+    tracker = _rechecking(easy, monkeypatch, reference, interval=3, recheck_trans=0.5)
+    for i in (1, 2):
+        before = len(tracker._memories.short)
+        ft = tracker.track(easy.frames[i], i)
+        assert ft.recheck is not None and ft.recheck.confirmed and ft.recheck.chosen == -1
+        assert len(tracker._memories.short) == before + 1
+        assert ft.reference_confidence == pytest.approx(0.1)
+
+
+@pytest.mark.parametrize(
+    "field, value",
+    [
+        ("recheck_overlap", 0.0),
+        ("recheck_interval", -1),
+        ("recheck_below", 1.0),
+        ("recheck_accept", 0.0),
+        ("recheck_candidates", 0),
+        ("recheck_trans", 0.0),
+    ],
+)
+def test_recheck_parameters_are_checked(field, value):
+    with pytest.raises(ValueError, match=field):
+        TrackerParams(**{field: value})
