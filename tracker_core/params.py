@@ -147,16 +147,18 @@ class TrackerParams:
     # first one included) scores ``recheck_candidates`` boxes at the target's typical size,
     # uniform within ``recheck_trans`` of its mean side around the box, with both models;
     # the box moves to the candidate the reference scores highest among those the online
-    # model accepts, when the reference scores it at least ``recheck_accept`` and it lies
+    # model accepts, when the reference scores it at least ``recheck_accept``, it lies
     # elsewhere (IoU with the box < ``recheck_overlap``: one that overlaps confirms the box
-    # and the doubt starts over); that frame stores no samples. 0: off (the thesis; every
-    # track as before).
+    # and the doubt starts over), and ``recheck_sightings`` rechecks in a row found it there
+    # (each find overlapping the last by ``recheck_overlap``); that frame stores no
+    # samples. 0: off (the thesis; every track as before).
     recheck_interval: int = 0
     recheck_below: float = 0.5
     recheck_accept: float = 0.8
     recheck_candidates: int = 256
     recheck_trans: float = 2.0
     recheck_overlap: float = 0.3
+    recheck_sightings: int = 2
     # ours (speed): >0 trains every online update on a second thread, on a copy of conv4-fc9,
     # while tracking goes on with the current weights; a periodic update's weights take over
     # this many frames after its memory was collected, a failure update's on the next frame
@@ -255,8 +257,8 @@ class TrackerParams:
             )
         if not all(0.0 < v < 1.0 for v in (self.recheck_below, self.recheck_accept)):
             raise ValueError("recheck_below and recheck_accept must be in (0, 1)")
-        if not 0.0 < self.recheck_overlap <= 1.0:
-            raise ValueError("recheck_overlap must be in (0, 1]")
+        if not 0.0 < self.recheck_overlap <= 1.0 or self.recheck_sightings < 1:
+            raise ValueError("recheck_overlap must be in (0, 1] and recheck_sightings >= 1")
         if self.hard_negative_rescore < 1 or self.init_hard_negative_rescore < 1:
             raise ValueError("hard_negative_rescore and init_hard_negative_rescore must be >= 1")
 

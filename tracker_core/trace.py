@@ -103,6 +103,9 @@ class RecheckTrace:
     # the reference's best candidate overlaps the box (TrackerParams.recheck_overlap): the
     # target is where the box is, and the doubt starts over
     confirmed: bool = False
+    # how many rechecks in a row (this one included) found the target at this place
+    # elsewhere; the box moves at TrackerParams.recheck_sightings (0: none found elsewhere)
+    sightings: int = 0
 
     def to_json(self) -> dict[str, Any]:
         return {
@@ -112,6 +115,7 @@ class RecheckTrace:
             "chosen": self.chosen,
             "search_scale": self.search_scale,
             "confirmed": self.confirmed,
+            "sightings": self.sightings,
         }
 
     @classmethod
@@ -123,6 +127,7 @@ class RecheckTrace:
             chosen=int(d["chosen"]),
             search_scale=float(d["search_scale"]),
             confirmed=bool(d.get("confirmed", False)),
+            sightings=int(d.get("sightings", 0)),
         )
 
 

@@ -159,6 +159,9 @@ class TIMRTracker:
         self._reference: TIMRNet | None = None
         self._recheck_rng = np.random.default_rng((seed, 2))
         self._doubt_streak = 0
+        # recheck_sightings: where the last rechecks found the target elsewhere, how often
+        self._sighting: np.ndarray | None = None
+        self._sightings = 0
         self._memories = Memories(
             self.params.short_memory_frames,
             self.params.long_memory_frames,
@@ -393,7 +396,7 @@ class TIMRTracker:
     def _keep_reference(self) -> None:
         """The reference model of ``recheck_interval``: a copy of the weights the given boxes
         just trained (it shares the frozen trunk)."""
-        self._doubt_streak = 0
+        self._doubt_streak, self._sighting, self._sightings = 0, None, 0
         if self.params.recheck_interval:
             self._reference = _training_copy(self.net)
 
@@ -742,21 +745,38 @@ class TIMRTracker:
         _, ref = self._score(self._features(ff, box), self._reference)
         reference = float(ref[0])
         if reference >= p.recheck_below:
-            self._doubt_streak = 0
+            self._doubt_streak, self._sighting, self._sightings = 0, None, 0
             return reference, None
         self._doubt_streak += 1
         if (self._doubt_streak - 1) % p.recheck_interval:
             return reference, None
-        recheck = self._recheck(ff, box)
-        if recheck.chosen < 0 and recheck.confirmed:
-            self._doubt_streak = 0  # the reference found the target where the box is
+        recheck, best = self._recheck(ff, box)
+        if recheck.confirmed:  # the reference found the target where the box is
+            self._doubt_streak, self._sighting, self._sightings = 0, None, 0
+            return reference, recheck
+        if best < 0:
+            self._sighting, self._sightings = None, 0
+            return reference, recheck
+        seen = recheck.candidates[best]
+        again = self._sighting is not None and (
+            float(iou_cxcywh(seen[None], self._sighting[None])[0]) >= p.recheck_overlap
+        )
+        self._sightings = self._sightings + 1 if again else 1
+        self._sighting = seen
+        moved = self._sightings >= p.recheck_sightings
+        recheck = dataclasses.replace(
+            recheck, chosen=best if moved else -1, sightings=self._sightings
+        )
+        if moved:
+            self._doubt_streak, self._sighting, self._sightings = 0, None, 0
         return reference, recheck
 
-    def _recheck(self, ff: _FrameFeatures, box: np.ndarray) -> RecheckTrace:
-        """Score boxes at the target's typical size around ``box`` with both models; choose
+    def _recheck(self, ff: _FrameFeatures, box: np.ndarray) -> tuple[RecheckTrace, int]:
+        """Score boxes at the target's typical size around ``box`` with both models; find
         the one the reference scores highest among those the online model accepts, if the
-        reference accepts it at ``recheck_accept`` and it lies elsewhere (IoU with ``box``
-        below ``recheck_overlap``; one that overlaps confirms the box)."""
+        reference accepts it at ``recheck_accept``: where it overlaps ``box`` (IoU >=
+        ``recheck_overlap``) it confirms the box; -> (the search, nothing chosen yet; the
+        index of a find elsewhere, or -1)."""
         p = self.params
         w, h = self._frame_size
         typical = np.concatenate([box[:2], np.median(np.array(self._sizes), axis=0)])
@@ -779,14 +799,15 @@ class TIMRTracker:
         best = int(ranked.argmax())
         found = float(ranked[best]) >= p.recheck_accept
         here = found and float(iou_cxcywh(cand[best : best + 1], box[None])[0]) >= p.recheck_overlap
-        return RecheckTrace(
+        trace = RecheckTrace(
             candidates=cand,
             scores=live.numpy().astype(np.float32),
             reference_scores=ref.numpy().astype(np.float32),
-            chosen=best if found and not here else -1,
+            chosen=-1,
             search_scale=p.recheck_trans,
             confirmed=here,
         )
+        return trace, best if found and not here else -1
 
     def _redetect(self, ff: _FrameFeatures, around: np.ndarray) -> RedetectionTrace:
         """Line 17: score Gaussian candidates around the last estimate, widening if lost;

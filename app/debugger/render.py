@@ -4,7 +4,8 @@ overlays, the frame's text, the probability table and the confidence curve.
 Colours on the frame: cyan the run's final box, orange the selected iteration's input box
 and magenta its output box (thin grey: every step of the frame), green ground truth,
 yellow the compared run, white the box you dragged (the one a run or correction uses),
-re-detection candidates blue (low score) to red (high) with the chosen one in white.
+re-detection candidates blue (low score) to red (high) with the chosen one in white; a
+recheck's candidates (``recheck_interval``) the same way by the reference model's score.
 """
 
 from __future__ import annotations
@@ -71,7 +72,7 @@ def _draw_run(s: Session, ft: Any) -> None:
     if ft is None:
         for layer in ("final", "refined", "predicted", "steps", "iter_in", "iter_out"):
             draw(layer, [], WHITE, 1.0)
-        _draw_candidates(s, None)
+        _draw_candidates(s, None, None, -1)
         with s.quiet():
             panel.iter_slider.disabled = True
         panel.probabilities.content = probability_html(None)
@@ -101,29 +102,35 @@ def _draw_run(s: Session, ft: Any) -> None:
         draw("iter_in", [view.box_in], ORANGE, 1.5)
         draw("iter_out", [view.box_out], MAGENTA, 2.5)
     panel.probabilities.content = probability_html(view)
-    _draw_candidates(s, ft.redetection)
+    red, rc = ft.redetection, ft.recheck  # never both: a recheck needs an accepted box
+    if red is not None:
+        _draw_candidates(s, red.candidates, red.scores, max(red.chosen, 0))
+    elif rc is not None:
+        _draw_candidates(s, rc.candidates, rc.reference_scores, rc.chosen)
+    else:
+        _draw_candidates(s, None, None, -1)
     s.iteration_shown = view
 
 
-def _draw_candidates(s: Session, red: Any) -> None:
-    """Re-detection candidates in :data:`SCORE_BINS` layers, one colour each (blue: low
-    score, red: high; per-vertex colours came out washed-out), the chosen one white."""
+def _draw_candidates(s: Session, candidates: Any, scores: Any, chosen: int) -> None:
+    """Candidates in :data:`SCORE_BINS` layers, one colour each (blue: low score, red:
+    high; per-vertex colours came out washed-out), the chosen one (if >= 0) white."""
     draw = s.scene.draw
-    if red is None or len(red.scores) == 0:
+    if candidates is None or len(scores) == 0:
         for b in range(SCORE_BINS):
             draw(f"candidates{b}", [], WHITE, 1.5)
         draw("chosen", [], WHITE, 3.0)
         return
-    boxes = cxcywh_to_xywh_array(red.candidates)
-    scores = np.nan_to_num(np.asarray(red.scores, dtype=np.float64), nan=0.0)
+    boxes = cxcywh_to_xywh_array(candidates)
+    scores = np.nan_to_num(np.asarray(scores, dtype=np.float64), nan=0.0)
     bins = np.clip((scores * SCORE_BINS).astype(int), 0, SCORE_BINS - 1)
     colours = score_colors((np.arange(SCORE_BINS) + 0.5) / SCORE_BINS)
     for b in range(SCORE_BINS):
         members = [tuple(float(v) for v in box) for box in boxes[bins == b]]
         colour = tuple(int(c) for c in colours[b])
         draw(f"candidates{b}", members, colour, 1.5)  # type: ignore[arg-type]
-    chosen = boxes[min(max(red.chosen, 0), len(boxes) - 1)]
-    draw("chosen", [tuple(float(v) for v in chosen)], WHITE, 3.0)  # type: ignore[list-item]
+    picked = [] if chosen < 0 else [tuple(float(v) for v in boxes[min(chosen, len(boxes) - 1)])]
+    draw("chosen", picked, WHITE, 3.0)  # type: ignore[arg-type]
 
 
 def frame_text(s: Session, ft: Any, gt: XYWH | None, cmp_ft: Any, cmp_box: XYWH | None) -> str:
@@ -159,6 +166,7 @@ def frame_text(s: Session, ft: Any, gt: XYWH | None, cmp_ft: Any, cmp_box: XYWH 
                 f"re-detection: {len(red.scores)} candidates, chosen #{best} "
                 f"score {float(red.scores[best]):.2f}, search x{red.search_scale:.2f}"
             )
+        lines.extend(_recheck_text(ft))
         if ft.update is not None:
             u = ft.update
             lines.append(
@@ -174,6 +182,34 @@ def frame_text(s: Session, ft: Any, gt: XYWH | None, cmp_ft: Any, cmp_box: XYWH 
                 f"{iou_xywh(box, cmp_box):.2f}"
             )
     return "  \n".join(x for x in lines if x)
+
+
+def _recheck_text(ft: Any) -> list[str]:
+    """What the reference model said of the box, and what its recheck did."""
+    if ft.reference_confidence is None:
+        return []
+    lines = [f"reference model: {ft.reference_confidence:.2f}"]
+    rc = ft.recheck
+    if rc is None or not len(rc.scores):
+        return lines
+    best = int(np.argmax(rc.reference_scores))
+    head = f"recheck over {len(rc.scores)} candidates (±{rc.search_scale:g} sides): "
+    if rc.chosen >= 0:
+        k = rc.chosen
+        tail = (
+            f"**moved** to #{k}, q={float(rc.scores[k]):.2f}, "
+            f"reference {float(rc.reference_scores[k]):.2f}"
+        )
+    elif rc.confirmed:
+        tail = f"the reference finds the target at the box ({float(rc.reference_scores[best]):.2f})"
+    elif rc.sightings:
+        tail = (
+            f"the reference sees the target elsewhere ({float(rc.reference_scores[best]):.2f}; "
+            f"{rc.sightings} recheck(s) in a row)"
+        )
+    else:
+        tail = f"nothing both accept (best reference {float(rc.reference_scores[best]):.2f})"
+    return [*lines, head + tail]
 
 
 def update_curve(s: Session) -> None:

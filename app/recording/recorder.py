@@ -16,7 +16,8 @@ Entities (image pixel coordinates, boxes drawn as x, y, w, h):
     /video/box              the final box, labelled with its confidence (red on failure)
     /video/groundtruth      the ground truth, where known (CLI datasets)
     /video/keyframe         a user keyframe / correction box on its frame
-    /video/candidates       re-detection candidates, coloured by score; cleared afterwards
+    /video/candidates       re-detection candidates, coloured by score (a recheck's by the
+                            reference model's score); cleared afterwards
     /probabilities/<group>  the probability row of each group at each iteration
                             (MT: horizontal, vertical, scale x 3 actions; ST: action x 11)
     /confidence/final       the frame's final Confidence-Net score
@@ -297,7 +298,7 @@ class TraceRecorder:
                 self._event(f"learnt the user keyframes on frames {frames}", "INFO")
         for note in self.context.notes.get(f, ()):
             self._event(note, "INFO")
-        if self._candidates_shown and ft.redetection is None:
+        if self._candidates_shown and ft.redetection is None and ft.recheck is None:
             rec.log(f"{VIDEO}/candidates", rr.Clear(recursive=False))
             self._candidates_shown = False
         if n:
@@ -408,25 +409,33 @@ class TraceRecorder:
         rec.log("iterations", rr.Scalars(ft.n_iterations))
         rd = ft.redetection
         if rd is not None:
-            xywh = _xywh(rd.candidates)
-            radii = np.full(len(xywh), 0.5, dtype=np.float32)
-            if 0 <= rd.chosen < len(radii):
-                radii[rd.chosen] = 2.0
-            rec.log(
-                f"{VIDEO}/candidates",
-                rr.Boxes2D(
-                    array=xywh,
-                    array_format=rr.Box2DFormat.XYWH,
-                    colors=score_colors(rd.scores),
-                    radii=radii,
-                ),
-            )
-            self._candidates_shown = True
+            xywh = self._log_candidates(rd.candidates, rd.scores, rd.chosen)
             best = float(rd.scores[rd.chosen]) if len(rd.scores) else float("nan")
             self._event(
                 f"frame {f}: re-detection over {len(xywh)} candidates "
                 f"(search scale {rd.search_scale:.2f}), best score {best:.3f}",
                 "WARN",
+            )
+        rc = ft.recheck
+        if rc is not None and len(rc.scores):
+            self._log_candidates(rc.candidates, rc.reference_scores, rc.chosen)
+            k = rc.chosen if rc.chosen >= 0 else int(np.argmax(rc.reference_scores))
+            what = (
+                "moved the box to"
+                if rc.chosen >= 0
+                else "confirmed the box with"
+                if rc.confirmed
+                else f"kept the box (sighting {rc.sightings} in a row elsewhere):"
+                if rc.sightings
+                else "kept the box; best"
+            )
+            ref = "?" if ft.reference_confidence is None else f"{ft.reference_confidence:.3f}"
+            self._event(
+                f"frame {f}: the reference model doubted the box ({ref}); "
+                f"recheck over {len(rc.scores)} candidates "
+                f"{what} a candidate at confidence {float(rc.scores[k]):.3f}, reference "
+                f"{float(rc.reference_scores[k]):.3f}",
+                "WARN" if rc.chosen >= 0 else "INFO",
             )
         if ft.failed:
             self._event(
@@ -449,6 +458,24 @@ class TraceRecorder:
                 rec.log("update/transform_loss", rr.Scalars(up.transform_losses[-1]))
             if up.confidence_losses:
                 rec.log("update/confidence_loss", rr.Scalars(up.confidence_losses[-1]))
+
+    def _log_candidates(self, boxes: np.ndarray, scores: np.ndarray, chosen: int) -> np.ndarray:
+        """``video/candidates`` coloured by ``scores``, ``chosen`` (if >= 0) thicker; -> xywh."""
+        xywh = _xywh(boxes)
+        radii = np.full(len(xywh), 0.5, dtype=np.float32)
+        if 0 <= chosen < len(radii):
+            radii[chosen] = 2.0
+        self._rec.log(
+            f"{VIDEO}/candidates",
+            rr.Boxes2D(
+                array=xywh,
+                array_format=rr.Box2DFormat.XYWH,
+                colors=score_colors(scores),
+                radii=radii,
+            ),
+        )
+        self._candidates_shown = True
+        return xywh
 
     # ------------------------------------------------------------------ lifetime
     def flush(self) -> None:

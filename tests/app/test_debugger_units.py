@@ -207,6 +207,14 @@ def test_failures_of_crafted_trace():
     assert "box jump" in by_frame[9]
     assert set(by_frame) == {6, 9}
     assert failures[0].label == "frame 6: low confidence, re-detection (q=0.20)"
+    from tracker_core.trace import RecheckTrace
+
+    cand = np.array([[20.0, 20.0, 10.0, 10.0]])
+    for chosen, listed in ((0, True), (-1, False)):
+        rc = RecheckTrace(cand, np.float32([0.9]), np.float32([0.9]), chosen, 2.0, chosen < 0)
+        moved = {**frames, 3: dataclasses.replace(frames[3], recheck=rc)}
+        reasons = {f.frame: f.reasons for f in find_failures(moved, 0.5)}
+        assert (reasons.get(3) == ("recheck move",)) == listed
 
 
 def test_iou_collapse_needs_ground_truth():
@@ -251,6 +259,35 @@ def test_frame_text_names_the_motion_prior_s_search_start():
     moved = dataclasses.replace(ft, predicted_box=ft.start_box + np.array([3.25, -1.5, 0, 0]))
     text = frame_text(s, moved, None, None, None)  # type: ignore[arg-type]
     assert "search started +3.2, -1.5 px from the last box (motion)" in text
+
+
+def test_frame_text_says_what_the_reference_model_and_its_recheck_did():
+    from tracker_core.trace import RecheckTrace
+
+    ft = crafted_frames()[2]
+    s = SimpleNamespace(trace=object(), iteration_shown=None)
+    assert "reference" not in frame_text(s, ft, None, None, None)  # type: ignore[arg-type]
+    cand = np.array([[20.0, 20.0, 10.0, 10.0], [40.0, 24.0, 10.0, 10.0]])
+
+    def text(chosen: int, confirmed: bool) -> str:
+        rc = RecheckTrace(
+            cand, np.float32([0.9, 0.97]), np.float32([0.3, 0.91]), chosen, 2.0, confirmed
+        )
+        shown = dataclasses.replace(ft, reference_confidence=0.12, recheck=rc)
+        return frame_text(s, shown, None, None, None)  # type: ignore[arg-type]
+
+    assert "reference model: 0.12" in text(1, False)
+    assert "recheck over 2 candidates (±2 sides): **moved** to #1, q=0.97, reference 0.91" in text(
+        1, False
+    )
+    assert "the reference finds the target at the box (0.91)" in text(-1, True)
+    assert "nothing both accept (best reference 0.91)" in text(-1, False)
+    rc = RecheckTrace(cand, np.float32([0.9, 0.97]), np.float32([0.3, 0.91]), -1, 2.0, False, 1)
+    seen = dataclasses.replace(ft, reference_confidence=0.12, recheck=rc)
+    said = frame_text(s, seen, None, None, None)  # type: ignore[arg-type]
+    assert "the reference sees the target elsewhere (0.91; 1 recheck(s) in a row)" in said
+    plain = dataclasses.replace(ft, reference_confidence=0.8)
+    assert "recheck" not in frame_text(s, plain, None, None, None)  # type: ignore[arg-type]
 
 
 def test_groundtruth_file(tmp_path):

@@ -36,6 +36,7 @@ from tracker_core import actions as act
 from tracker_core.trace import (
     FrameTrace,
     IterationTrace,
+    RecheckTrace,
     RedetectionTrace,
     TraceHeader,
     UpdateTrace,
@@ -123,10 +124,10 @@ def check_against_trace(store, frames: list[FrameTrace], header: TraceHeader) ->
             assert len(p["value"]) == len(header.action_names[header.group_names.index(group)])
             assert sum(p["value"]) == pytest.approx(1.0, abs=1e-5)
     candidates = rows(store, "/video/candidates", "Boxes2D:centers", index="frame")
-    assert {c["frame"] for c in candidates} == {f.index for f in frames if f.redetection}
+    searched = {f.index: f.redetection or f.recheck for f in frames if f.redetection or f.recheck}
+    assert {c["frame"] for c in candidates} == set(searched)
     for c in candidates:
-        rd = next(f.redetection for f in frames if f.index == c["frame"])
-        assert rd is not None and len(c["value"]) == len(rd.candidates)
+        assert len(c["value"]) == len(searched[c["frame"]].candidates)
     images = rows(store, "/video/image", "EncodedImage:blob", index="frame")
     assert [i["frame"] for i in images] == [f.index for f in frames]
     finals = rows(store, "/video/box", "Boxes2D:centers", index="frame")
@@ -266,6 +267,39 @@ def test_optional_boxes_show_on_their_frames_only(tmp_path, field, entity):
         assert box is not None and r["value"][0] == pytest.approx(box[:2].tolist(), abs=1e-3)
     cleared = {e["frame"] for e in rows(store, f"/video/{entity}", "Clear:is_recursive", "frame")}
     assert cleared == {3, 5}  # the plain frames after one that had it
+
+
+def test_rechecks_show_their_candidates_and_say_what_they_did(tmp_path):
+    """A recheck's candidates show on its frame (cleared on the next plain frame), and the
+    event log says whether it moved the box, confirmed it or found nothing."""
+    header, frames = fake_run(n=7, redetect=())
+    cand = np.array([[20.0, 20.0, 10.0, 10.0], [40.0, 24.0, 10.0, 10.0]])
+
+    def rechecked(f, chosen, confirmed):
+        rc = RecheckTrace(
+            cand, np.float32([0.9, 0.95]), np.float32([0.3, 0.92]), chosen, 2.0, confirmed
+        )
+        return dataclasses.replace(f, reference_confidence=0.2, recheck=rc)
+
+    frames[2] = rechecked(frames[2], 1, False)
+    frames[4] = rechecked(frames[4], -1, True)
+    frames[5] = rechecked(frames[5], -1, False)
+    frames[6] = dataclasses.replace(
+        frames[5], index=6, recheck=dataclasses.replace(frames[5].recheck, sightings=1)
+    )
+    path = write_recording(
+        tmp_path / "r.rrd", header, frames, _images(fake_images(7)), RunContext("abcdef012345")
+    )
+    store = read_store(path)
+    check_against_trace(store, frames, header)
+    cleared = {e["frame"] for e in rows(store, "/video/candidates", "Clear:is_recursive", "frame")}
+    assert cleared == {3}
+    said = {f: (lvl, t) for f, lvl, t in event_texts(store) if "recheck" in t}
+    assert set(said) == {2, 4, 5, 6}
+    assert "kept the box (sighting 1 in a row elsewhere): a candidate" in said[6][1]
+    assert said[2][0] == "WARN" and "moved the box to a candidate at confidence 0.950" in said[2][1]
+    assert "confirmed the box" in said[4][1] and "kept the box" in said[5][1]
+    assert "doubted the box (0.200)" in said[2][1]
 
 
 def test_a_flushed_prefix_of_a_live_recording_is_readable(tmp_path):

@@ -631,9 +631,13 @@ def test_doubt_searches_on_its_first_frame_and_then_every_interval(easy, monkeyp
     assert searched == [True, False, False, True, False, False, True, False]
 
 
-def test_recheck_moves_to_what_both_models_accept_and_the_reference_prefers(easy, monkeypatch):
+@pytest.mark.parametrize("sightings", [1, 2])
+def test_recheck_moves_to_what_both_models_accept_and_the_reference_prefers(
+    easy, monkeypatch, sightings
+):
     """The online model accepts the target and a look-alike 1.7 sides away; the reference
-    accepts only the look-alike: the box moves there and the frame stores nothing."""
+    accepts only the look-alike: once ``recheck_sightings`` rechecks in a row found it
+    there, the box moves there and that frame stores nothing."""
     gt = xywh_to_cxcywh(easy.groundtruth)
     side = gt[1, 2:].mean()
     h, w = easy.frames[1].shape[:2]
@@ -645,18 +649,33 @@ def test_recheck_moves_to_what_both_models_accept_and_the_reference_prefers(easy
 
     def reference(boxes):
         d = np.hypot(*(boxes[:, :2] - elsewhere).T) / side
-        return np.exp(-(d**2) / 0.5)
+        return np.exp(-(d**2) / 0.05)
 
     def online(boxes, conf):  # the look-alike scores as the target does
         return np.where(near(boxes, elsewhere, 0.5), 0.9, conf)
 
-    tracker = _rechecking(easy, monkeypatch, reference, online=online, bbox_regression_samples=0)
+    tracker = _rechecking(
+        easy,
+        monkeypatch,
+        reference,
+        online=online,
+        bbox_regression_samples=0,
+        recheck_candidates=2000,
+        recheck_sightings=sightings,
+    )
+    for i in range(1, sightings):  # sighted, not moved: the frame is remembered as usual
+        before = len(tracker._memories.short)
+        ft = tracker.track(easy.frames[i], i)
+        assert ft.recheck is not None and ft.recheck.chosen == -1
+        assert ft.recheck.sightings == i and not ft.recheck.confirmed
+        assert len(tracker._memories.short) == before + 1
+    i = sightings
     before = len(tracker._memories.short)
     sizes = np.array(tracker._sizes)
-    ft = tracker.track(easy.frames[1], 1)
+    ft = tracker.track(easy.frames[i], i)
     rc = ft.recheck
     assert rc is not None and ft.reference_confidence is not None
-    assert ft.reference_confidence < 0.5
+    assert ft.reference_confidence < 0.5 and rc.sightings == sightings
     typical = np.median(sizes, axis=0)
     np.testing.assert_allclose(rc.candidates[0, 2:], typical)
     ratio = rc.candidates[:, 2:] / typical
@@ -668,7 +687,7 @@ def test_recheck_moves_to_what_both_models_accept_and_the_reference_prefers(easy
     accepted = rc.scores > 0.5
     expected = int(np.argmax(np.where(accepted, rc.reference_scores, -1.0)))
     assert accepted[expected] and rc.reference_scores[expected] >= 0.8
-    assert rc.chosen == expected and near(rc.candidates[expected : expected + 1], elsewhere, 0.5)
+    assert rc.chosen == expected and near(rc.candidates[expected : expected + 1], elsewhere, 0.2)
     np.testing.assert_array_equal(ft.box, rc.candidates[expected])
     assert ft.confidence == pytest.approx(float(rc.scores[expected]))
     assert not ft.failed and len(tracker._memories.short) == before  # a moved box stores nothing
@@ -702,6 +721,7 @@ def test_a_reference_that_finds_the_target_at_the_box_confirms_it(easy, monkeypa
 @pytest.mark.parametrize(
     "field, value",
     [
+        ("recheck_sightings", 0),
         ("recheck_overlap", 0.0),
         ("recheck_interval", -1),
         ("recheck_below", 1.0),
