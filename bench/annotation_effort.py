@@ -786,6 +786,12 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--root", action="append", required=True, type=Path)
     p.add_argument("--workflows", default=",".join(WORKFLOWS))
     p.add_argument("--seeds", type=int, default=1, help="seeds 0..N-1 for the TIMR workflows")
+    p.add_argument(
+        "--first-seed",
+        type=int,
+        default=0,
+        help="start the seeds here (K..K+N-1), e.g. to add seeds",
+    )
     p.add_argument("--sequences", default=None, help="only these (comma-separated names)")
     p.add_argument("--url", default=None, help="a running server (default: start one)")
     p.add_argument("--token", default=None)
@@ -913,7 +919,8 @@ def main(argv: list[str] | None = None) -> int:
         api = Api(url, args.token)
         for seq in seqs:
             for wf in workflows:
-                seeds = [0] if wf in DETERMINISTIC else list(range(args.seeds))
+                first = args.first_seed
+                seeds = [0] if wf in DETERMINISTIC else list(range(first, first + args.seeds))
                 key = (
                     wf
                     if args.merge == "crossfade" or wf in ("forward", "interpolate")
