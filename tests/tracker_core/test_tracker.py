@@ -608,15 +608,28 @@ def _rechecking(easy, monkeypatch, reference_score, interval: int = 1, online=No
     return tracker
 
 
-def test_without_rechecks_there_is_no_reference_and_the_trace_says_nothing(runs):
-    assert all(f.reference_confidence is None and f.recheck is None for f in runs["mt"])
+def test_without_rechecks_there_is_no_reference_and_the_trace_says_nothing(easy):
+    params = dataclasses.replace(FAST, init_iterations=3, recheck_interval=0)
+    tracker = create_tracker("mt", None, 0, params).tracker
+    tracker.initialize(easy.frames[0], Box.from_xywh(*easy.groundtruth[0]))
+    assert tracker._reference is None
+    for i in range(1, 4):
+        ft = tracker.track(easy.frames[i], i)
+        assert ft.reference_confidence is None and ft.recheck is None
+
+
+def test_rechecks_are_on_by_default_and_score_every_accepted_box(runs):
+    assert TrackerParams().recheck_interval == 1
+    accepted = [f for f in runs["mt"][1:] if f.redetection is None and not f.failed]
+    assert accepted and all(f.reference_confidence is not None for f in accepted)
 
 
 def test_a_reference_that_agrees_changes_no_box(easy, monkeypatch):
     """Rechecks draw from their own stream and none runs while the reference accepts: the
     boxes are those of a run without them."""
     tracker = _rechecking(easy, monkeypatch, lambda b: np.full(len(b), 0.9))
-    plain = create_tracker("mt", None, 0, dataclasses.replace(FAST, init_iterations=3)).tracker
+    off = dataclasses.replace(FAST, init_iterations=3, recheck_interval=0)
+    plain = create_tracker("mt", None, 0, off).tracker
     plain.initialize(easy.frames[0], Box.from_xywh(*easy.groundtruth[0]))
     for i in range(1, 8):
         a, b = tracker.track(easy.frames[i], i), plain.track(easy.frames[i], i)
