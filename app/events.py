@@ -57,6 +57,7 @@ def frame_events(ft: FrameTrace, run: RunRecord) -> list[tuple[str, dict[str, An
                 "confidence": _num(ft.confidence),
                 "iterations": ft.n_iterations,
                 "redetection": ft.redetection is not None,
+                "recheck_moved": ft.recheck is not None and ft.recheck.chosen >= 0,
                 "failed": ft.failed,
                 "seconds": _num(ft.timings.total),
                 "frames_done": done,

@@ -85,7 +85,8 @@ class AnnotationManager:
                 (cx - w / 2, cy - h / 2, w, h),  # as FrameTrace.box_xywh
                 float(d["confidence"]),
                 bool(d["failed"]),
-                d.get("redetection") is not None,
+                # a recheck that moved the box jumped to a searched place, as re-detection
+                d.get("redetection") is not None or (d.get("recheck") or {}).get("chosen", -1) >= 0,
                 None if tracked is None else _xywh(tracked),
             )
         with self._guard:

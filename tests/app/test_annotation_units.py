@@ -428,3 +428,28 @@ def test_pass_cache_reads_the_refined_box(tmp_path):
     got = AnnotationManager().passes(data, run_id)
     assert got[frames[1].index].tracked_box == (40.0, 35.0, 20.0, 10.0)
     assert got[frames[0].index].tracked_box is None
+
+
+def test_pass_cache_counts_a_recheck_move_as_a_re_detection(tmp_path):
+    """A box a recheck moved jumped to a searched place: the review treats it as one."""
+    import dataclasses
+
+    import numpy as np
+
+    from app.annotation.state import AnnotationManager
+    from app.storage import DataDir
+    from tests.app.test_debugger_units import HEADER, crafted_frames
+    from tracker_core.trace import RecheckTrace, write_trace
+
+    data = DataDir(tmp_path)
+    data.create()
+    run_id = "0123456789abcdef"
+    frames = crafted_frames(4)
+    cand = np.array([[50.0, 40.0, 20.0, 10.0]])
+    for i, chosen in ((1, 0), (2, -1)):
+        rc = RecheckTrace(cand, np.float32([0.9]), np.float32([0.9]), chosen, 2.0)
+        frames[i] = dataclasses.replace(frames[i], reference_confidence=0.2, recheck=rc)
+    write_trace(data.trace_path(run_id), HEADER, frames)
+    got = AnnotationManager().passes(data, run_id)
+    assert got[frames[1].index].redetected and not got[frames[2].index].redetected
+    assert not got[frames[3].index].redetected
