@@ -469,10 +469,8 @@ class TIMRTracker:
         if proposals is not None:
             proposals.scores[proposals.chosen] = iterations[0].confidence
         t_refine = time.perf_counter() - t0 - (ff.seconds - feat_propose)
-        feat_refine = ff.seconds
         # Ours: the reference model's word on an accepted box, and a wide search on its doubt.
-        t0 = time.perf_counter()
-        feat_before = ff.seconds
+        t0, feat_before = time.perf_counter(), ff.seconds
         reference, recheck = self._doubt(ff, box, conf)
         moved = recheck is not None and recheck.chosen >= 0
         if moved:
@@ -480,7 +478,7 @@ class TIMRTracker:
             box, conf = recheck.candidates[recheck.chosen], float(recheck.scores[recheck.chosen])
         t_recheck = time.perf_counter() - t0 - (ff.seconds - feat_before)
         # Lines 12-16: accept and remember (not a box the recheck just moved: it is a guess).
-        t0 = time.perf_counter()
+        t0, feat_before = time.perf_counter(), ff.seconds
         if conf > p.confidence_threshold:
             self._trans = p.candidate_trans
         remember = max(p.confidence_threshold, p.memory_threshold)
@@ -488,7 +486,7 @@ class TIMRTracker:
             path = [] if unconverged else iterations  # a wandering path holds no positives
             visited = np.array([it.box_in for it in path if it.confidence > remember] + [box])
             self._memories.push(self._draw_frame_samples(ff, box, visited, index))
-        t_mem = time.perf_counter() - t0 - (ff.seconds - feat_refine)
+        t_mem = time.perf_counter() - t0 - (ff.seconds - feat_before)
         # Lines 17-19: re-detection.
         redetection = None
         t0 = time.perf_counter()
