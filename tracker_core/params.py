@@ -151,10 +151,11 @@ class TrackerParams:
     # elsewhere (IoU with the box < ``recheck_overlap``: one that overlaps confirms the box
     # and the doubt starts over), and ``recheck_sightings`` rechecks in a row found it there
     # (each find overlapping the last by ``recheck_overlap``); that frame stores no
-    # samples. 0: off (the thesis). 1 since round 9: validation 0.661 +- 0.006 against
-    # 0.625 +- 0.026 with 0, the same tracks on 10 of 11 targets and Jogging.2 held on all
-    # three seeds (docs/results.md).
-    recheck_interval: int = 1
+    # samples. 0: off (the thesis). 3 since round 9: validation 0.661 +- 0.005 against
+    # 0.625 +- 0.026 with 0 (1: 0.661 +- 0.006, at ~2x the cost; 5: 0.624, the sightings
+    # too far apart), the same tracks on 10 of 11 targets and Jogging.2 held on all three
+    # seeds; ~2.5 ms a frame on the tuning sequences (docs/results.md).
+    recheck_interval: int = 3
     recheck_below: float = 0.5
     recheck_accept: float = 0.8
     recheck_candidates: int = 256

@@ -619,7 +619,7 @@ def test_without_rechecks_there_is_no_reference_and_the_trace_says_nothing(easy)
 
 
 def test_rechecks_are_on_by_default_and_score_every_accepted_box(runs):
-    assert TrackerParams().recheck_interval == 1
+    assert TrackerParams().recheck_interval == 3
     accepted = [f for f in runs["mt"][1:] if f.redetection is None and not f.failed]
     assert accepted and all(f.reference_confidence is not None for f in accepted)
 
