@@ -2,7 +2,7 @@
 track, driving a real TIMR Studio server over its REST API only.
 
     .venv/bin/python bench/annotation_effort.py --root DIR [--root DIR ...]
-        [--workflows forward,segments,interpolate,csrt,review] [--seeds N]
+        [--workflows forward,segments,interpolate,csrt,review] [--seeds N] [--first-seed K]
         [--sequences A,B] [--url URL] [--fast-tracker] [--set KEY=VALUE] [--json OUT]
 
 Sequences with ground truth are found under each ``--root`` (any layout
