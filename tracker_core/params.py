@@ -152,8 +152,8 @@ class TrackerParams:
     # and the doubt starts over), and ``recheck_sightings`` rechecks in a row found it there
     # (each find overlapping the last by ``recheck_overlap``); that frame stores no
     # samples. 0: off (the thesis). 3 since round 9: validation 0.661 +- 0.005 against
-    # 0.625 +- 0.026 with 0 (1: 0.661 +- 0.006, at ~2x the cost; 5: 0.624, the sightings
-    # too far apart), the same tracks on 10 of 11 targets and Jogging.2 held on all three
+    # 0.625 +- 0.026 with 0 (1: 0.661 +- 0.006, at ~2x the cost; 5: 0.624, Jogging.2 lost
+    # again), the same tracks on 10 of 11 targets and Jogging.2 held on all three
     # seeds; ~2.5 ms a frame on the tuning sequences (docs/results.md).
     recheck_interval: int = 3
     recheck_below: float = 0.5
