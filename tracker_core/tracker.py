@@ -788,6 +788,10 @@ class TIMRTracker:
         wide = _FrameFeatures(ff.frame, typical, [])
         region, _ = self._new_region(wide, cand, p.max_region_px)
         cand = cand[region.covers(cand, tolerance=0.5, cell_stride=p.cell_stride)]
+        if not len(cand):  # (a lopsided span at the frame's edge): nothing to score
+            ff.seconds += wide.seconds
+            none = np.zeros(0, np.float32)
+            return RecheckTrace(cand, none, none, -1, p.recheck_trans), -1
         feats = self._features(wide, cand)
         ff.seconds += wide.seconds
         _, live = self._score(feats)

@@ -731,6 +731,24 @@ def test_a_reference_that_finds_the_target_at_the_box_confirms_it(easy, monkeypa
         assert ft.reference_confidence == pytest.approx(0.1)
 
 
+def test_a_recheck_whose_region_covers_no_candidate_finds_nothing(easy, monkeypatch):
+    tracker = _rechecking(easy, monkeypatch, lambda b: np.full(len(b), 0.1))
+    new_region = tracker._new_region
+
+    def covering_nothing(ff, boxes, max_px):
+        region, maps = new_region(ff, boxes, max_px)
+        monkeypatch.setattr(type(region), "covers", lambda *a, **k: np.zeros(len(boxes), bool))
+        return region, maps
+
+    monkeypatch.setattr(tracker, "_new_region", covering_nothing)
+    box = xywh_to_cxcywh(easy.groundtruth)[0]
+    from tracker_core.tracker import _FrameFeatures
+
+    rc, best = tracker._recheck(_FrameFeatures(easy.frames[1], box, []), box)
+    assert best == -1 and rc.chosen == -1 and not rc.confirmed
+    assert rc.candidates.shape == (0, 4) and len(rc.scores) == len(rc.reference_scores) == 0
+
+
 @pytest.mark.parametrize(
     "field, value",
     [
