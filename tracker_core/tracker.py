@@ -396,7 +396,7 @@ class TIMRTracker:
     def _keep_reference(self) -> None:
         """The reference model of ``recheck_interval``: a copy of the weights the given boxes
         just trained (it shares the frozen trunk)."""
-        self._doubt_streak, self._sighting, self._sightings = 0, None, 0
+        self._forget_doubt()
         if self.params.recheck_interval:
             self._reference = _training_copy(self.net)
 
@@ -681,6 +681,13 @@ class TIMRTracker:
         self._sizes.append(box[2:].copy())
         self._typical = None
 
+    def _typical_size(self) -> np.ndarray:
+        """(w, h): the median of the accepted boxes' sizes, computed once until a size is
+        added (so once per failure streak)."""
+        if self._typical is None:
+            self._typical = np.median(np.array(self._sizes), axis=0)
+        return self._typical
+
     def _predicted(self, last: np.ndarray) -> np.ndarray:
         """Where this frame's search starts: the last box moved by ``motion_prior`` of the
         velocity (the last box itself when the prior is off or the velocity unknown)."""
@@ -743,14 +750,14 @@ class TIMRTracker:
         _, ref = self._score(self._features(ff, box), self._reference)
         reference = float(ref[0])
         if reference >= p.recheck_below:
-            self._doubt_streak, self._sighting, self._sightings = 0, None, 0
+            self._forget_doubt()
             return reference, None
         self._doubt_streak += 1
         if (self._doubt_streak - 1) % p.recheck_interval:
             return reference, None
         recheck, best = self._recheck(ff, box)
         if recheck.confirmed:  # the reference found the target where the box is
-            self._doubt_streak, self._sighting, self._sightings = 0, None, 0
+            self._forget_doubt()
             return reference, recheck
         if best < 0:
             self._sighting, self._sightings = None, 0
@@ -766,8 +773,11 @@ class TIMRTracker:
             recheck, chosen=best if moved else -1, sightings=self._sightings
         )
         if moved:
-            self._doubt_streak, self._sighting, self._sightings = 0, None, 0
+            self._forget_doubt()
         return reference, recheck
+
+    def _forget_doubt(self) -> None:
+        self._doubt_streak, self._sighting, self._sightings = 0, None, 0
 
     def _recheck(self, ff: _FrameFeatures, box: np.ndarray) -> tuple[RecheckTrace, int]:
         """Score boxes at the target's typical size around ``box`` with both models; find
@@ -777,7 +787,7 @@ class TIMRTracker:
         index of a find elsewhere, or -1)."""
         p = self.params
         w, h = self._frame_size
-        typical = np.concatenate([box[:2], np.median(np.array(self._sizes), axis=0)])
+        typical = np.concatenate([box[:2], self._typical_size()])
         cand = sampling.uniform_samples(
             self._recheck_rng, typical, p.recheck_candidates, p.recheck_trans, p.candidate_scale
         )
@@ -821,9 +831,7 @@ class TIMRTracker:
             self._rng, around, p.n_candidates - n_anchor, self._trans, p.candidate_scale
         )
         if n_anchor:
-            if self._typical is None:  # once per failure streak: the sizes wait for a success
-                self._typical = np.median(np.array(self._sizes), axis=0)
-            typical = np.concatenate([around[:2], self._typical])
+            typical = np.concatenate([around[:2], self._typical_size()])
             anchored = sampling.gaussian_samples(
                 self._rng, typical, n_anchor, self._trans, p.candidate_scale
             )
