@@ -18,6 +18,10 @@ from tracker_core.actions import SIGMA, Mode
 from tracker_core.backbones import BACKBONES
 from tracker_core.patches import BOX_CELL_STRIDE
 
+#: TrackerParams.bfloat16's values, and what "auto" means on a CPU with native bfloat16.
+BF16_MODES = ("auto", "off", "mining", "training")
+BF16_AUTO = "training"
+
 
 @dataclass(frozen=True, slots=True)
 class TrackerParams:
@@ -162,6 +166,27 @@ class TrackerParams:
     recheck_trans: float = 2.0
     recheck_overlap: float = 0.3
     recheck_sightings: int = 2
+    # ours (round 10, speed): after a recheck confirmed the box, this many doubted frames
+    # pass without a search (the reference doubts correct boxes of targets whose look has
+    # changed, person11 and Bird2, on most frames; each search there only confirms the box
+    # again). 0: the next doubted frame searches (round 9). 9 (round 10): validation
+    # tracks identical to 0's (and to 30's), recheck time 1.3 -> 0.8 ms a frame.
+    recheck_confirm_wait: int = 9
+    # ours (round 10): a target lost for a while may be anywhere in the frame, beyond the
+    # re-detection's reach (data/train Human3: lost at frame ~60 for good, the target ~4
+    # box sizes from the held box, where the online model scores it 1.00 and the reference
+    # 0.84-1.00). On every ``wide_redetect_every``-th failed frame of a streak whose
+    # re-detection failed too, a grid of boxes at the typical size, ``wide_redetect_step``
+    # mean sides apart, over the frame within ``wide_redetect_span`` mean sides of the held
+    # box (so its cost does not grow with the resolution) is scored by the reference model
+    # (kept for this even with rechecks off) and, where it scores at least
+    # ``recheck_accept``, by the online model; the best by the reference among those the
+    # online model accepts becomes the box (that frame stores no samples). 0: off. 10
+    # (round 10): validation 0.659 +- 0.008 against 0.657 +- 0.006 (Human3 seed 1 0.11 ->
+    # 0.16, the other 32 tracks identical; 5 scored the same).
+    wide_redetect_every: int = 10
+    wide_redetect_step: float = 0.25
+    wide_redetect_span: float = 8.0
     # ours (speed): >0 trains every online update on a second thread, on a copy of conv4-fc9,
     # while tracking goes on with the current weights; a periodic update's weights take over
     # this many frames after its memory was collected, a failure update's on the next frame
@@ -184,6 +209,14 @@ class TrackerParams:
     # iterations: it keeps py-MDNet's per-iteration scoring (init_hard_negative_rescore).
     hard_negative_rescore: int = 10
     init_hard_negative_rescore: int = 1
+    # ours (round 10, speed): online training's matrix products in bfloat16 where the CPU
+    # multiplies it natively (AVX512-BF16 or AMX: ~3x faster than MKL's float32 here).
+    # "mining": the hard-negative pools are scored in bfloat16 (only their ranking counts);
+    # "training": the SGD steps' forward and backward too (mixed precision: the weights
+    # and their updates stay float32); "off": float32 everywhere; "auto": BF16_AUTO on such
+    # a CPU, "off" elsewhere (the tracker resolves it: its params, and a trace header,
+    # record what ran). Tracking's own scores are float32 in every mode.
+    bfloat16: str = "auto"
     # --- optimiser (3.5.5): SGD, momentum 0.9, weight decay 0.0005, lr 0.001. The first
     # frame uses 0.002 for 60 iterations (ours): a random conv4-fc5 has to learn from scratch
     # there (0.001/30 left the heads near chance, 0.005 was unstable on small targets);
@@ -262,8 +295,19 @@ class TrackerParams:
             raise ValueError("recheck_below and recheck_accept must be in (0, 1)")
         if not 0.0 < self.recheck_overlap <= 1.0 or self.recheck_sightings < 1:
             raise ValueError("recheck_overlap must be in (0, 1] and recheck_sightings >= 1")
+        if self.recheck_confirm_wait < 0:
+            raise ValueError("recheck_confirm_wait must be >= 0")
+        if (
+            self.wide_redetect_every < 0
+            or min(self.wide_redetect_step, self.wide_redetect_span) <= 0
+        ):
+            raise ValueError(
+                "wide_redetect_every must be >= 0, wide_redetect_step and wide_redetect_span > 0"
+            )
         if self.hard_negative_rescore < 1 or self.init_hard_negative_rescore < 1:
             raise ValueError("hard_negative_rescore and init_hard_negative_rescore must be >= 1")
+        if self.bfloat16 not in BF16_MODES:
+            raise ValueError(f"bfloat16 must be one of {', '.join(BF16_MODES)}")
 
 
 def with_overrides(params: TrackerParams, items: list[str] | tuple[str, ...]) -> TrackerParams:

@@ -93,13 +93,16 @@ class RedetectionTrace:
 class RecheckTrace:
     """A wide search scored by the online model and by the reference model (the one the
     given boxes left; TrackerParams.recheck_interval), run because the reference doubted
-    the refined box."""
+    the refined box; or (``search_scale`` inf, TrackerParams.wide_redetect_every) the
+    frame-wide search of a failed frame whose re-detection failed too."""
 
     candidates: np.ndarray  # (K, 4) cxcywh, at the target's typical size
-    scores: np.ndarray  # (K,) float32 online Confidence-Net score
+    # (K,) float32 online Confidence-Net score; NaN where the reference scored the
+    # candidate below TrackerParams.recheck_accept (it cannot be chosen: not scored)
+    scores: np.ndarray
     reference_scores: np.ndarray  # (K,) float32 the reference model's score
     chosen: int  # the candidate the box moved to; -1: the box stayed
-    search_scale: float  # half-width of the search, in mean sides of the typical size
+    search_scale: float  # half-width of the search, in mean sides of the typical size (inf: frame)
     # the reference's best candidate overlaps the box (TrackerParams.recheck_overlap): the
     # target is where the box is, and the doubt starts over
     confirmed: bool = False

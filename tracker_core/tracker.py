@@ -56,8 +56,8 @@ from tracker_core.backbones import FeatureMaps
 from tracker_core.boxes import Box, clip_cxcywh, iou_cxcywh
 from tracker_core.memory import FrameSamples, Memories, SampleSet, collect, sample_counts
 from tracker_core.network import TIMRNet
-from tracker_core.params import TrackerParams
-from tracker_core.patches import SearchRegion, as_rgb, region_around
+from tracker_core.params import BF16_AUTO, TrackerParams
+from tracker_core.patches import SearchRegion, as_rgb, padded_size, region_around
 from tracker_core.trace import (
     FrameTrace,
     IterationTrace,
@@ -99,6 +99,15 @@ class _PendingUpdate:
         return dataclasses.replace(self._result, lag_frames=index - self.started)
 
 
+def bf16_native() -> bool:
+    """Whether this CPU multiplies bfloat16 natively (AVX512-BF16 or AMX), where it is ~3x
+    faster than float32; elsewhere it is emulated and slower (TrackerParams.bfloat16)."""
+    try:
+        return bool(torch.cpu._is_avx512_bf16_supported() or torch.cpu._is_amx_tile_supported())
+    except AttributeError:  # pragma: no cover - torch-version guard
+        return False
+
+
 def _training_copy(net: TIMRNet) -> TIMRNet:
     """A copy of ``net`` that shares its frozen trunk, for training on another thread."""
     memo: dict[int, object] = {id(net.backbone): net.backbone}
@@ -125,6 +134,11 @@ class TIMRTracker:
             raise ValueError(
                 f"params mode {self.params.mode!r} != network mode {net.config.mode!r}"
             )
+        if self.params.bfloat16 == "auto":
+            resolved = BF16_AUTO if bf16_native() else "off"
+            self.params = dataclasses.replace(self.params, bfloat16=resolved)
+        self._mine_bf16 = self.params.bfloat16 in ("mining", "training")
+        self._train_bf16 = self.params.bfloat16 == "training"
         self.net = net
         # what online updates train: ``net`` itself, or (update_lag > 0) a copy trained on the
         # update thread whose weights are copied into ``net`` when they take over
@@ -159,6 +173,7 @@ class TIMRTracker:
         self._reference: TIMRNet | None = None
         self._recheck_rng = np.random.default_rng((seed, 2))
         self._doubt_streak = 0
+        self._confirm_wait = 0  # recheck_confirm_wait: doubted frames left without a search
         # recheck_sightings: where the last rechecks found the target elsewhere, how often
         self._sighting: np.ndarray | None = None
         self._sightings = 0
@@ -205,16 +220,17 @@ class TIMRTracker:
         return fmaps.sample(region.cell_grid(boxes, stride))
 
     def _new_region(
-        self, ff: _FrameFeatures, boxes: np.ndarray, max_px: int
+        self, ff: _FrameFeatures, boxes: np.ndarray, max_px: int, margin: int | None = None
     ) -> tuple[SearchRegion, FeatureMaps]:
         """The trunk's maps of a new region of the frame covering ``boxes`` (up to ``max_px``
-        input pixels a side), kept in ``ff``."""
+        input pixels a side; ``margin`` cells around them, default ``search_margin_cells``),
+        kept in ``ff``."""
         p = self.params
         backbone = self.net.backbone
         region = region_around(
             ff.reference,
             boxes,
-            p.search_margin_cells,
+            p.search_margin_cells if margin is None else margin,
             max_px,
             p.cell_stride,
             backbone.geometry,
@@ -241,13 +257,15 @@ class TIMRTracker:
 
     @torch.no_grad()
     def _score(
-        self, feats: torch.Tensor, net: TIMRNet | None = None
+        self, feats: torch.Tensor, net: TIMRNet | None = None, bf16: bool = False
     ) -> tuple[torch.Tensor, torch.Tensor]:
-        """Eval-mode heads: (transformation probabilities, confidence = P(target))."""
+        """Eval-mode heads: (transformation probabilities, confidence = P(target)); ``bf16``:
+        the products in bfloat16 (hard-negative mining only)."""
         net = net or self.net
         self._set_training(net, False)
-        trans, conf = net(feats)
-        return trans.softmax(dim=-1), conf.softmax(dim=-1)[:, 1]
+        with torch.autocast("cpu", dtype=torch.bfloat16, enabled=bf16):
+            trans, conf = net(feats)
+        return trans.float().softmax(dim=-1), conf.float().softmax(dim=-1)[:, 1]
 
     def _publish(self) -> None:
         """The trainer's conv4-fc9 weights take over tracking (no-op when they are one)."""
@@ -394,10 +412,11 @@ class TIMRTracker:
         return dataclasses.replace(trace, seconds=time.perf_counter() - t0)
 
     def _keep_reference(self) -> None:
-        """The reference model of ``recheck_interval``: a copy of the weights the given boxes
-        just trained (it shares the frozen trunk)."""
+        """The reference model of ``recheck_interval`` and ``wide_redetect_every``: a copy of
+        the weights the given boxes just trained (it shares the frozen trunk)."""
         self._forget_doubt()
-        if self.params.recheck_interval:
+        self._confirm_wait = 0
+        if self.params.recheck_interval or self.params.wide_redetect_every:
             self._reference = _training_copy(self.net)
 
     def _given_box_samples(
@@ -502,6 +521,18 @@ class TIMRTracker:
             else:
                 self._trans = p.candidate_trans
         t_redetect = time.perf_counter() - t0 - (ff.seconds - feat_before)
+        # Ours: lost for a while, a search at the target's typical size far beyond the last box.
+        every = p.wide_redetect_every
+        if conf <= p.confidence_threshold and every and (self._failure_streak + 1) % every == 0:
+            t0, feat_before = time.perf_counter(), ff.seconds
+            recheck = self._search_frame(ff, start)
+            if recheck.chosen >= 0:
+                moved = True
+                box = recheck.candidates[recheck.chosen]
+                conf = float(recheck.scores[recheck.chosen])
+                self._trans = p.candidate_trans
+                self._forget_doubt()
+            t_recheck += time.perf_counter() - t0 - (ff.seconds - feat_before)
         failed = conf <= p.confidence_threshold
         result = box
         t0, feat_before = time.perf_counter(), ff.seconds
@@ -745,12 +776,15 @@ class TIMRTracker:
         the wide search its doubt starts (on the first doubted frame of a streak, then on
         every ``recheck_interval``-th); -> (score or None, search or None)."""
         p = self.params
-        if self._reference is None or conf <= p.confidence_threshold:
+        if not p.recheck_interval or self._reference is None or conf <= p.confidence_threshold:
             return None, None
         _, ref = self._score(self._features(ff, box), self._reference)
         reference = float(ref[0])
         if reference >= p.recheck_below:
             self._forget_doubt()
+            return reference, None
+        if self._confirm_wait:
+            self._confirm_wait -= 1
             return reference, None
         self._doubt_streak += 1
         if (self._doubt_streak - 1) % p.recheck_interval:
@@ -758,6 +792,7 @@ class TIMRTracker:
         recheck, best = self._recheck(ff, box)
         if recheck.confirmed:  # the reference found the target where the box is
             self._forget_doubt()
+            self._confirm_wait = p.recheck_confirm_wait
             return reference, recheck
         if best < 0:
             self._sighting, self._sightings = None, 0
@@ -780,9 +815,9 @@ class TIMRTracker:
         self._doubt_streak, self._sighting, self._sightings = 0, None, 0
 
     def _recheck(self, ff: _FrameFeatures, box: np.ndarray) -> tuple[RecheckTrace, int]:
-        """Score boxes at the target's typical size around ``box`` with both models; find
-        the one the reference scores highest among those the online model accepts, if the
-        reference accepts it at ``recheck_accept``: where it overlaps ``box`` (IoU >=
+        """Score boxes at the target's typical size around ``box`` with the reference (and
+        those it accepts at ``recheck_accept`` with the online model too); find the one the
+        reference scores highest among those both accept: where it overlaps ``box`` (IoU >=
         ``recheck_overlap``) it confirms the box; -> (the search, nothing chosen yet; the
         index of a find elsewhere, or -1)."""
         p = self.params
@@ -802,24 +837,110 @@ class TIMRTracker:
             ff.seconds += wide.seconds
             none = np.zeros(0, np.float32)
             return RecheckTrace(cand, none, none, -1, p.recheck_trans), -1
-        feats = self._features(wide, cand)
+        cand, live, ref, best = self._both_score([(wide, cand)])
         ff.seconds += wide.seconds
-        _, live = self._score(feats)
-        assert self._reference is not None
-        _, ref = self._score(feats, self._reference)
-        ranked = torch.where(live > p.confidence_threshold, ref, torch.full_like(ref, -1.0))
-        best = int(ranked.argmax())
-        found = float(ranked[best]) >= p.recheck_accept
-        here = found and float(iou_cxcywh(cand[best : best + 1], box[None])[0]) >= p.recheck_overlap
+        overlap = float(iou_cxcywh(cand[best : best + 1], box[None])[0]) if best >= 0 else 0.0
+        here = overlap >= p.recheck_overlap
         trace = RecheckTrace(
             candidates=cand,
-            scores=live.numpy().astype(np.float32),
-            reference_scores=ref.numpy().astype(np.float32),
+            scores=live,
+            reference_scores=ref,
             chosen=-1,
             search_scale=p.recheck_trans,
             confirmed=here,
         )
-        return trace, best if found and not here else -1
+        return trace, best if not here else -1
+
+    def _both_score(
+        self, groups: list[tuple[_FrameFeatures, np.ndarray]]
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray, int]:
+        """Score candidates (``groups``: boxes, and the features whose regions cover them)
+        with the reference, and those it accepts at ``recheck_accept`` with the online model
+        too (nothing else can be chosen: half the scoring time; the others' online scores
+        stay NaN); -> (candidates, online, reference, index of the reference's best among
+        those both accept, or -1)."""
+        p = self.params
+        assert self._reference is not None
+        live_parts, ref_parts = [], []
+        for ff, group in groups:
+            _, ref = self._score(self._features(ff, group), self._reference)
+            able = ref >= p.recheck_accept
+            live = torch.full_like(ref, float("nan"))
+            if bool(able.any()):
+                live[able] = self._score(self._features(ff, group[able.numpy()]))[1]
+            live_parts.append(live)
+            ref_parts.append(ref)
+        cand = np.vstack([group for _, group in groups])
+        live, ref = torch.cat(live_parts), torch.cat(ref_parts)
+        ranked = torch.where(live > p.confidence_threshold, ref, torch.full_like(ref, -1.0))
+        best = int(ranked.argmax())
+        found = float(ranked[best]) >= p.recheck_accept
+        return (
+            cand,
+            live.numpy().astype(np.float32),
+            ref.numpy().astype(np.float32),
+            best if found else -1,
+        )
+
+    def _search_frame(self, ff: _FrameFeatures, around: np.ndarray) -> RecheckTrace:
+        """``wide_redetect_every``: a grid of boxes at the target's typical size over the
+        frame, within ``wide_redetect_span`` mean sides of ``around`` (the cost stays that
+        of a fixed number of box sizes at any resolution), scored as a recheck's
+        (``_both_score``) in regions of their own; the trace's ``chosen`` is the find (-1:
+        none)."""
+        p = self.params
+        w, h = self._frame_size
+        size = self._typical_size()
+        side = float(size.mean())
+        step = p.wide_redetect_step * side
+        reach = p.wide_redetect_span * side
+
+        def axis(centre: float, extent: float, box: float) -> np.ndarray:
+            lo, hi = max(0.0, centre - reach), min(extent, centre + reach)
+            span = max(0.0, hi - lo - box)
+            n = int(span // step) + 1
+            return lo + box / 2 + (span - step * (n - 1)) / 2 + step * np.arange(n)
+
+        xs = axis(float(around[0]), w, float(size[0]))
+        ys = axis(float(around[1]), h, float(size[1]))
+        grid = np.array([[x, y, size[0], size[1]] for y in ys for x in xs])
+        # tiles of candidates whose regions fit the cap: a region at this scale spans
+        # ``max_region_px`` input pixels, less the boxes' crop windows; each tile's region
+        # is set up at the typical size around the tile's own boxes
+        probe = region_around(
+            np.array([w / 2, h / 2, size[0], size[1]]),
+            None,
+            0,
+            p.max_region_px,
+            p.cell_stride,
+            self.net.backbone.geometry,
+            p.region_scale,
+        )
+        span = np.array([probe.frame_per_px_x, probe.frame_per_px_y]) * p.max_region_px
+        tile = np.maximum(0.8 * span - padded_size(grid[0])[0], step)
+        extent = grid[-1, :2] - grid[0, :2]
+        tile = (extent + 1e-6) / np.maximum(1.0, np.ceil(extent / tile))  # even tiles
+        keys = np.floor((grid[:, :2] - grid[0, :2]) / tile).astype(int)
+        groups: list[tuple[_FrameFeatures, np.ndarray]] = []
+        for key in np.unique(keys, axis=0):
+            group = grid[(keys == key).all(axis=1)]
+            tile_ff = _FrameFeatures(ff.frame, np.concatenate([group[:, :2].mean(0), size]), [])
+            region, _ = self._new_region(tile_ff, group, p.max_region_px, margin=0)
+            ff.seconds += tile_ff.seconds
+            group = group[region.covers(group, tolerance=0.5, cell_stride=p.cell_stride)]
+            if len(group):
+                groups.append((tile_ff, group))
+        none = np.zeros(0, np.float32)
+        cand, live, ref, best = (
+            self._both_score(groups) if groups else (np.zeros((0, 4)), none, none, -1)
+        )
+        return RecheckTrace(
+            candidates=cand,
+            scores=live,
+            reference_scores=ref,
+            chosen=best,
+            search_scale=float("inf"),
+        )
 
     def _redetect(self, ff: _FrameFeatures, around: np.ndarray) -> RedetectionTrace:
         """Line 17: score Gaussian candidates around the last estimate, widening if lost;
@@ -917,14 +1038,17 @@ class TIMRTracker:
         for it, (ti, pi, pool) in enumerate(draws if ready else []):
             if it % every == 0:
                 todo = torch.unique(torch.cat([d[2] for d in draws[it : it + every]]))
-                neg_scores[todo] = self._score(data.negatives[todo].float(), net)[1]
+                feats = data.negatives[todo].float()
+                neg_scores[todo] = self._score(feats, net, self._mine_bf16)[1]
             hard = pool[neg_scores[pool].topk(min(p.hard_negatives, len(pool))).indices]
             self._set_training(net, True)
             n_ti = len(ti)
             batch = torch.cat(
                 [data.transform_features[ti], data.positives[pi], data.negatives[hard]]
             ).float()
-            trans_logits, conf_logits = net(batch)
+            with torch.autocast("cpu", dtype=torch.bfloat16, enabled=self._train_bf16):
+                trans_logits, conf_logits = net(batch)
+            trans_logits, conf_logits = trans_logits.float(), conf_logits.float()
             labels = data.transform_labels[ti]
             t_loss = F.cross_entropy(
                 trans_logits[:n_ti].reshape(-1, trans_logits.shape[-1]), labels.reshape(-1)

@@ -10,6 +10,7 @@ recheck's candidates (``recheck_interval``) the same way by the reference model'
 
 from __future__ import annotations
 
+import math
 import time
 from typing import TYPE_CHECKING, Any
 
@@ -102,11 +103,12 @@ def _draw_run(s: Session, ft: Any) -> None:
         draw("iter_in", [view.box_in], ORANGE, 1.5)
         draw("iter_out", [view.box_out], MAGENTA, 2.5)
     panel.probabilities.content = probability_html(view)
-    red, rc = ft.redetection, ft.recheck  # never both: a recheck needs an accepted box
-    if red is not None:
-        _draw_candidates(s, red.candidates, red.scores, max(red.chosen, 0))
-    elif rc is not None:
+    # both only where a frame-wide search followed a failed re-detection: the later one
+    red, rc = ft.redetection, ft.recheck
+    if rc is not None:
         _draw_candidates(s, rc.candidates, rc.reference_scores, rc.chosen)
+    elif red is not None:
+        _draw_candidates(s, red.candidates, red.scores, max(red.chosen, 0))
     else:
         _draw_candidates(s, None, None, -1)
     s.iteration_shown = view
@@ -185,20 +187,25 @@ def frame_text(s: Session, ft: Any, gt: XYWH | None, cmp_ft: Any, cmp_box: XYWH 
 
 
 def _recheck_text(ft: Any) -> list[str]:
-    """What the reference model said of the box, and what its recheck did."""
-    if ft.reference_confidence is None:
-        return []
-    lines = [f"reference model: {ft.reference_confidence:.2f}"]
+    """What the reference model said of the box, and what its recheck (or, on a failed
+    frame, its frame-wide search) did."""
+    lines = []
+    if ft.reference_confidence is not None:
+        lines.append(f"reference model: {ft.reference_confidence:.2f}")
     rc = ft.recheck
     if rc is None or not len(rc.scores):
         return lines
     best = int(np.argmax(rc.reference_scores))
-    head = f"recheck over {len(rc.scores)} candidates (±{rc.search_scale:g} sides): "
+    frame_wide = math.isinf(rc.search_scale)
+    if frame_wide:
+        head = f"frame-wide search over {len(rc.scores)} candidates: "
+    else:
+        head = f"recheck over {len(rc.scores)} candidates (±{rc.search_scale:g} sides): "
     if rc.chosen >= 0:
         k = rc.chosen
         tail = (
-            f"**moved** to #{k}, q={float(rc.scores[k]):.2f}, "
-            f"reference {float(rc.reference_scores[k]):.2f}"
+            f"{'**found the target** at' if frame_wide else '**moved** to'} #{k}, "
+            f"q={float(rc.scores[k]):.2f}, reference {float(rc.reference_scores[k]):.2f}"
         )
     elif rc.confirmed:
         tail = f"the reference finds the target at the box ({float(rc.reference_scores[best]):.2f})"

@@ -215,6 +215,9 @@ def test_failures_of_crafted_trace():
         moved = {**frames, 3: dataclasses.replace(frames[3], recheck=rc)}
         reasons = {f.frame: f.reasons for f in find_failures(moved, 0.5)}
         assert (reasons.get(3) == ("recheck move",)) == listed
+    wide = RecheckTrace(cand, np.float32([0.9]), np.float32([0.9]), 0, np.inf)
+    found = {**frames, 3: dataclasses.replace(frames[3], recheck=wide)}
+    assert {f.frame: f.reasons for f in find_failures(found, 0.5)}[3] == ("frame-wide find",)
 
 
 def test_iou_collapse_needs_ground_truth():
@@ -288,6 +291,15 @@ def test_frame_text_says_what_the_reference_model_and_its_recheck_did():
     assert "the reference sees the target elsewhere (0.91; 1 recheck(s) in a row)" in said
     plain = dataclasses.replace(ft, reference_confidence=0.8)
     assert "recheck" not in frame_text(s, plain, None, None, None)  # type: ignore[arg-type]
+    # a failed frame's frame-wide search (no reference score of its own box)
+    for chosen, said in ((1, "**found the target** at #1, q=0.97"), (-1, "nothing both accept")):
+        wide = RecheckTrace(
+            cand, np.float32([np.nan, 0.97]), np.float32([0.3, 0.91]), chosen, np.inf
+        )
+        shown = dataclasses.replace(ft, reference_confidence=None, recheck=wide)
+        got = frame_text(s, shown, None, None, None)  # type: ignore[arg-type]
+        assert "frame-wide search over 2 candidates: " + said in got
+        assert "reference model:" not in got
 
 
 def test_groundtruth_file(tmp_path):

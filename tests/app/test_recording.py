@@ -124,7 +124,8 @@ def check_against_trace(store, frames: list[FrameTrace], header: TraceHeader) ->
             assert len(p["value"]) == len(header.action_names[header.group_names.index(group)])
             assert sum(p["value"]) == pytest.approx(1.0, abs=1e-5)
     candidates = rows(store, "/video/candidates", "Boxes2D:centers", index="frame")
-    searched = {f.index: f.redetection or f.recheck for f in frames if f.redetection or f.recheck}
+    # a frame-wide search after a re-detection replaces its candidates (same frame, later)
+    searched = {f.index: f.recheck or f.redetection for f in frames if f.redetection or f.recheck}
     assert {c["frame"] for c in candidates} == set(searched)
     for c in candidates:
         assert len(c["value"]) == len(searched[c["frame"]].candidates)
@@ -275,15 +276,14 @@ def test_rechecks_show_their_candidates_and_say_what_they_did(tmp_path):
     header, frames = fake_run(n=7, redetect=())
     cand = np.array([[20.0, 20.0, 10.0, 10.0], [40.0, 24.0, 10.0, 10.0]])
 
-    def rechecked(f, chosen, confirmed):
-        rc = RecheckTrace(
-            cand, np.float32([0.9, 0.95]), np.float32([0.3, 0.92]), chosen, 2.0, confirmed
-        )
+    def rechecked(f, chosen, confirmed, online=(0.9, 0.95), reference=(0.3, 0.92)):
+        rc = RecheckTrace(cand, np.float32(online), np.float32(reference), chosen, 2.0, confirmed)
         return dataclasses.replace(f, reference_confidence=0.2, recheck=rc)
 
     frames[2] = rechecked(frames[2], 1, False)
     frames[4] = rechecked(frames[4], -1, True)
-    frames[5] = rechecked(frames[5], -1, False)
+    # the reference accepts nothing: the online model scored nothing (NaN)
+    frames[5] = rechecked(frames[5], -1, False, (np.nan, np.nan), (0.3, 0.6))
     frames[6] = dataclasses.replace(
         frames[5], index=6, recheck=dataclasses.replace(frames[5].recheck, sightings=1)
     )
@@ -299,7 +299,35 @@ def test_rechecks_show_their_candidates_and_say_what_they_did(tmp_path):
     assert "kept the box (sighting 1 in a row elsewhere): a candidate" in said[6][1]
     assert said[2][0] == "WARN" and "moved the box to a candidate at confidence 0.950" in said[2][1]
     assert "confirmed the box" in said[4][1] and "kept the box" in said[5][1]
+    assert "confidence not scored, reference 0.600" in said[5][1]
     assert "doubted the box (0.200)" in said[2][1]
+
+
+def test_a_frame_wide_search_shows_its_candidates_and_says_what_it_found(tmp_path):
+    header, frames = fake_run(n=5, redetect=(2, 3))
+    cand = np.array([[20.0, 20.0, 10.0, 10.0], [40.0, 24.0, 10.0, 10.0]])
+    for f, chosen in ((2, -1), (3, 1)):
+        online = np.float32([np.nan, 0.9 if chosen >= 0 else np.nan])
+        rc = RecheckTrace(
+            cand, online, np.float32([0.3, 0.95 if chosen >= 0 else 0.6]), chosen, np.inf
+        )
+        frames[f] = dataclasses.replace(frames[f], recheck=rc)
+    path = write_recording(
+        tmp_path / "r.rrd", header, frames, _images(fake_images(5)), RunContext("abcdef012345")
+    )
+    store = read_store(path)
+    check_against_trace(store, frames, header)
+    said = {f: (lvl, t) for f, lvl, t in event_texts(store) if "frame-wide" in t}
+    assert set(said) == {2, 3}
+    assert (
+        said[2] == ("INFO", said[2][1])
+        and "found nothing; best a candidate at confidence not scored, reference 0.600"
+        in said[2][1]
+    )
+    assert (
+        said[3][0] == "WARN"
+        and "found the target at a candidate at confidence 0.900, reference 0.950" in said[3][1]
+    )
 
 
 def test_a_flushed_prefix_of_a_live_recording_is_readable(tmp_path):

@@ -163,9 +163,9 @@ def test_hard_negatives_are_scored_once_per_rescore_period(
     scored: list[int] = []
     score = tracker._score
 
-    def counting(feats, net=None):
+    def counting(feats, net=None, bf16=False):
         scored.append(len(feats))
-        return score(feats, net)
+        return score(feats, net, bf16)
 
     monkeypatch.setattr(tracker, "_score", counting)
     counts = (len(data.transform_features), len(data.positives), len(data.negatives))
@@ -179,6 +179,62 @@ def test_hard_negatives_are_scored_once_per_rescore_period(
     assert (
         np.isfinite(update.transform_losses).all() and np.isfinite(update.confidence_losses).all()
     )
+
+
+@pytest.mark.parametrize("native", [True, False])
+def test_bfloat16_auto_is_training_where_the_cpu_multiplies_it_natively(easy, monkeypatch, native):
+    import tracker_core.tracker as tracker_module
+
+    monkeypatch.setattr(tracker_module, "bf16_native", lambda: native)
+    tracker = create_tracker("mt", None, 0, dataclasses.replace(FAST, bfloat16="auto")).tracker
+    assert tracker.params.bfloat16 == ("training" if native else "off")  # what ran is recorded
+    assert TrackerParams().bfloat16 == "auto"
+    with pytest.raises(ValueError, match="bfloat16 must be one of"):
+        TrackerParams(bfloat16="half")
+
+
+@pytest.mark.parametrize("mode", ["off", "mining", "training"])
+def test_bfloat16_runs_mining_and_training_only_and_keeps_float32_weights(easy, monkeypatch, mode):
+    """Only the hard-negative scorings (and, in "training", the SGD steps) run in bfloat16:
+    every tracking score is float32, and the weights stay float32."""
+    params = dataclasses.replace(FAST, init_iterations=3, bfloat16=mode, update_lag=0)
+    tracker = create_tracker("mt", None, 0, params).tracker
+    calls: list[tuple[bool, bool]] = []  # (inside a training run, bf16)
+    score, train = tracker._score, tracker._train
+    training = [False]
+
+    def recording(feats, net=None, bf16=False):
+        calls.append((training[0], bf16))
+        return score(feats, net, bf16)
+
+    def marking(*args, **kwargs):
+        training[0] = True
+        try:
+            return train(*args, **kwargs)
+        finally:
+            training[0] = False
+
+    monkeypatch.setattr(tracker, "_score", recording)
+    monkeypatch.setattr(tracker, "_train", marking)
+    autocast: list[bool] = []
+    forward = type(tracker.net).forward
+
+    def watching(net, x):
+        out = forward(net, x)
+        if torch.is_grad_enabled():  # a training step
+            autocast.append(torch.is_autocast_enabled("cpu"))
+        return out
+
+    monkeypatch.setattr(type(tracker.net), "forward", watching)
+    init = tracker.initialize(easy.frames[0], Box.from_xywh(*easy.groundtruth[0]))
+    for i in range(1, 3):
+        tracker.track(easy.frames[i], i)
+    mining = [bf16 for inside, bf16 in calls if inside]
+    assert mining == [mode != "off"] * 3  # one scoring per first-frame iteration
+    assert not any(bf16 for inside, bf16 in calls if not inside)  # tracking: float32
+    assert autocast == [mode == "training"] * 3
+    assert all(q.dtype == torch.float32 for q in tracker.net.parameters())
+    assert np.isfinite(init.update.confidence_losses).all()
 
 
 def test_anchor_share_draws_that_share_of_every_update_from_the_given_boxes(easy):
@@ -594,9 +650,11 @@ def _rechecking(easy, monkeypatch, reference_score, interval: int = 1, online=No
         boxes_of[id(feats)] = np.asarray(boxes, dtype=np.float64).reshape(-1, 4)
         return feats
 
-    def scored(feats, net=None):
-        probs, conf = score(feats, net)
-        boxes = boxes_of[id(feats)]
+    def scored(feats, net=None, bf16=False):
+        probs, conf = score(feats, net, bf16)
+        boxes = boxes_of.get(id(feats))
+        if boxes is None:  # an update's hard-negative mining: stored samples, not boxes
+            return probs, conf
         if net is tracker._reference:
             conf = torch.as_tensor(reference_score(boxes), dtype=torch.float32)
         elif online is not None:
@@ -697,6 +755,9 @@ def test_recheck_moves_to_what_both_models_accept_and_the_reference_prefers(
     assert (ratio[inside] >= 1 / 1.05 - 1e-9).all() and (ratio[inside] <= 1.05 + 1e-9).all()
     offsets = np.abs(rc.candidates[:, :2] - ft.iterations[-1].box_in[:2]) / side
     assert offsets.max() <= 2.0 * 1.05 + 0.05
+    scored = rc.reference_scores >= 0.8  # the online model scores what the reference accepts
+    assert scored.any() and not scored.all()
+    assert np.isnan(rc.scores[~scored]).all() and not np.isnan(rc.scores[scored]).any()
     accepted = rc.scores > 0.5
     expected = int(np.argmax(np.where(accepted, rc.reference_scores, -1.0)))
     assert accepted[expected] and rc.reference_scores[expected] >= 0.8
@@ -707,6 +768,7 @@ def test_recheck_moves_to_what_both_models_accept_and_the_reference_prefers(
     back = type(ft).from_json(ft.to_json())
     assert back.recheck is not None and back.recheck.chosen == rc.chosen
     np.testing.assert_array_equal(back.recheck.reference_scores, rc.reference_scores)
+    np.testing.assert_array_equal(back.recheck.scores, rc.scores)  # NaN where not scored
     assert back.reference_confidence == ft.reference_confidence
 
 
@@ -731,6 +793,103 @@ def test_a_reference_that_finds_the_target_at_the_box_confirms_it(easy, monkeypa
         assert ft.reference_confidence == pytest.approx(0.1)
 
 
+def test_after_a_confirmation_the_wait_skips_that_many_doubted_frames(easy, monkeypatch):
+    """recheck_confirm_wait 2: a search confirms the box, the next two doubted frames do not
+    search, the third does (and confirms again)."""
+    side = xywh_to_cxcywh(easy.groundtruth)[0, 2:].mean()
+    refined: list[np.ndarray] = []
+
+    def reference(boxes):  # doubts every refined box, accepts boxes just beside it
+        if len(boxes) == 1:
+            refined.append(boxes[0])
+        d = np.hypot(*(boxes[:, :2] - refined[-1][:2]).T) / side
+        return np.where((d > 0.1) & (d < 0.4), 0.95, 0.1)
+
+    tracker = _rechecking(
+        easy, monkeypatch, reference, interval=3, recheck_trans=0.5, recheck_confirm_wait=2
+    )
+    traces = [tracker.track(easy.frames[i], i) for i in range(1, 8)]
+    assert all(ft.reference_confidence == pytest.approx(0.1) for ft in traces)
+    searched = [ft.recheck is not None and ft.recheck.confirmed for ft in traces]
+    assert searched == [True, False, False, True, False, False, True]
+
+
+def test_the_frame_wide_search_covers_the_whole_frame_at_the_typical_size(easy, monkeypatch):
+    from tracker_core.tracker import _FrameFeatures
+
+    tracker = _rechecking(
+        easy, monkeypatch, lambda b: np.full(len(b), 0.1), wide_redetect_span=100.0
+    )
+    box = xywh_to_cxcywh(easy.groundtruth)[0]
+    ff = _FrameFeatures(easy.frames[1], box, [])
+    rc = tracker._search_frame(ff, box)
+    h, w = easy.frames[1].shape[:2]
+    size = tracker._typical_size()
+    step = tracker.params.wide_redetect_step * size.mean()
+    nx, ny = int((w - size[0]) // step) + 1, int((h - size[1]) // step) + 1
+    assert len(rc.candidates) == nx * ny  # every grid box is scored (the tiles cover them)
+    np.testing.assert_allclose(rc.candidates[:, 2:], np.broadcast_to(size, (nx * ny, 2)))
+    lo, hi = rc.candidates[:, :2].min(axis=0), rc.candidates[:, :2].max(axis=0)
+    assert (lo - size / 2 >= 0).all() and (lo - size / 2 < step).all()
+    assert (hi + size / 2 <= [w, h]).all() and (hi + size / 2 > np.array([w, h]) - step).all()
+    assert rc.chosen == -1 and rc.search_scale == float("inf")
+    assert np.isnan(rc.scores).all()  # the reference accepted nothing: no online scoring
+    assert not ff.regions and ff.seconds > 0  # its own regions, their time counted
+
+
+def test_the_frame_wide_search_stays_within_its_span_of_the_held_box(easy, monkeypatch):
+    from tracker_core.tracker import _FrameFeatures
+
+    tracker = _rechecking(easy, monkeypatch, lambda b: np.full(len(b), 0.1), wide_redetect_span=2.0)
+    box = xywh_to_cxcywh(easy.groundtruth)[0]
+    rc = tracker._search_frame(_FrameFeatures(easy.frames[1], box, []), box)
+    size = tracker._typical_size()
+    side, step = size.mean(), tracker.params.wide_redetect_step * size.mean()
+    lo = rc.candidates[:, :2] - size / 2
+    hi = rc.candidates[:, :2] + size / 2
+    assert (lo >= box[:2] - 2 * side - 1e-6).all() and (hi <= box[:2] + 2 * side + 1e-6).all()
+    assert (lo.min(axis=0) < box[:2] - 2 * side + step).all()  # it reaches the span's edges
+    assert (hi.max(axis=0) > box[:2] + 2 * side - step).all()
+
+
+def test_a_lost_target_is_found_anywhere_by_the_frame_wide_search(easy, monkeypatch):
+    """Nothing near the last box scores: every frame fails; on the 2nd failed frame of the
+    streak (wide_redetect_every 2) the whole frame is searched and the box jumps to the one
+    place both models accept, far beyond the re-detection's reach; that frame stores no
+    samples."""
+    gt = xywh_to_cxcywh(easy.groundtruth)
+    side = gt[0, 2:].mean()
+    h, w = easy.frames[1].shape[:2]
+    frame = np.array([w, h], dtype=np.float64)
+    elsewhere = np.where(gt[0, :2] < frame / 2, 0.85 * frame, 0.15 * frame)  # far corner
+    assert np.hypot(*(elsewhere - gt[0, :2])) > 4 * side
+
+    def distance(boxes):
+        return np.hypot(*(boxes[:, :2] - elsewhere).T) / side
+
+    tracker = _rechecking(
+        easy,
+        monkeypatch,
+        lambda b: np.exp(-(distance(b) ** 2) / 0.5),
+        online=lambda b, conf: np.where(distance(b) < 0.3, 0.9, 0.1),
+        wide_redetect_every=2,
+        bbox_regression_samples=0,
+    )
+    first = tracker.track(easy.frames[1], 1)
+    assert first.failed and first.recheck is None and first.redetection is not None
+    before = len(tracker._memories.short)
+    ft = tracker.track(easy.frames[2], 2)
+    rc = ft.recheck
+    assert rc is not None and rc.search_scale == float("inf") and rc.chosen >= 0
+    assert ft.redetection is not None  # the local re-detection ran first, and failed
+    assert not ft.failed and ft.confidence == pytest.approx(0.9)
+    assert distance(ft.box[None])[0] < 0.3
+    np.testing.assert_array_equal(ft.box, rc.candidates[rc.chosen])
+    assert len(tracker._memories.short) == before  # a found box is a guess: nothing stored
+    back = type(ft).from_json(ft.to_json())
+    assert back.recheck is not None and back.recheck.search_scale == float("inf")
+
+
 def test_a_recheck_whose_region_covers_no_candidate_finds_nothing(easy, monkeypatch):
     tracker = _rechecking(easy, monkeypatch, lambda b: np.full(len(b), 0.1))
     new_region = tracker._new_region
@@ -753,6 +912,10 @@ def test_a_recheck_whose_region_covers_no_candidate_finds_nothing(easy, monkeypa
     "field, value",
     [
         ("recheck_sightings", 0),
+        ("recheck_confirm_wait", -1),
+        ("wide_redetect_every", -1),
+        ("wide_redetect_step", 0.0),
+        ("wide_redetect_span", 0.0),
         ("recheck_overlap", 0.0),
         ("recheck_interval", -1),
         ("recheck_below", 1.0),
