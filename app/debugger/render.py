@@ -29,6 +29,9 @@ if TYPE_CHECKING:
     from app.debugger.session import Session
 
 SCORE_BINS = 5  # colour classes of re-detection candidates
+# a frame-wide search scores over a thousand boxes on a 640x480 frame: drawn all, their grid
+# hides the image; the highest-scored this many (and the chosen one) are drawn
+MAX_CANDIDATES_DRAWN = 200
 CYAN = (0, 200, 255)
 ORANGE = (255, 150, 0)
 MAGENTA = (255, 0, 255)
@@ -116,15 +119,22 @@ def _draw_run(s: Session, ft: Any) -> None:
 
 def _draw_candidates(s: Session, candidates: Any, scores: Any, chosen: int) -> None:
     """Candidates in :data:`SCORE_BINS` layers, one colour each (blue: low score, red:
-    high; per-vertex colours came out washed-out), the chosen one (if >= 0) white."""
+    high; per-vertex colours came out washed-out), the chosen one (if >= 0) white; of more
+    than :data:`MAX_CANDIDATES_DRAWN`, the highest-scored that many."""
     draw = s.scene.draw
     if candidates is None or len(scores) == 0:
         for b in range(SCORE_BINS):
             draw(f"candidates{b}", [], WHITE, 1.5)
         draw("chosen", [], WHITE, 3.0)
         return
-    boxes = cxcywh_to_xywh_array(candidates)
     scores = np.nan_to_num(np.asarray(scores, dtype=np.float64), nan=0.0)
+    if len(scores) > MAX_CANDIDATES_DRAWN:
+        keep = np.argsort(-scores, kind="stable")[:MAX_CANDIDATES_DRAWN]
+        if chosen >= 0 and chosen not in keep:
+            keep = np.append(keep, chosen)
+        chosen = int(np.flatnonzero(keep == chosen)[0]) if chosen >= 0 else -1
+        candidates, scores = np.asarray(candidates)[keep], scores[keep]
+    boxes = cxcywh_to_xywh_array(candidates)
     bins = np.clip((scores * SCORE_BINS).astype(int), 0, SCORE_BINS - 1)
     colours = score_colors((np.arange(SCORE_BINS) + 0.5) / SCORE_BINS)
     for b in range(SCORE_BINS):

@@ -28,7 +28,7 @@ from app.debugger.model import (
     load_groundtruth,
     probability_html,
 )
-from app.debugger.render import frame_text
+from app.debugger.render import MAX_CANDIDATES_DRAWN, SCORE_BINS, _draw_candidates, frame_text
 from app.settings import Settings, default_viser_port
 from tests.app.helpers import free_port, running_app
 from tracker_core.trace import (
@@ -353,3 +353,20 @@ def test_debugger_binds_loopback_when_the_backend_is_public(tmp_path):
         assert client.app.state.debugger.host == "127.0.0.1"
         assert client.get("/debugger/").status_code == 401  # behind the same gate
         assert client.get("/debugger/", headers=headers).status_code == 200
+
+
+def test_a_search_with_more_candidates_than_drawn_shows_the_best_and_the_chosen_one():
+    drawn: dict[str, list] = {}
+    s = SimpleNamespace(
+        scene=SimpleNamespace(draw=lambda name, boxes, *a: drawn.__setitem__(name, boxes))
+    )
+    n = 3 * MAX_CANDIDATES_DRAWN
+    cand = np.column_stack([np.arange(n, dtype=float), np.zeros(n), np.ones(n), np.ones(n)])
+    scores = np.linspace(0.0, 0.99, n)
+    scores[7] = np.nan  # not scored: drawn as 0
+    _draw_candidates(s, cand, scores, 5)  # type: ignore[arg-type]
+    shown = [b for k in range(SCORE_BINS) for b in drawn[f"candidates{k}"]]
+    assert len(shown) == MAX_CANDIDATES_DRAWN + 1  # the best ones and the chosen one
+    assert min(b[0] for b in shown) == pytest.approx(5 - 0.5)  # the chosen (cx 5 -> x 4.5)
+    assert sorted(b[0] + 0.5 for b in shown)[1] == n - MAX_CANDIDATES_DRAWN
+    assert drawn["chosen"] == [(4.5, -0.5, 1.0, 1.0)]
