@@ -666,11 +666,17 @@ def _rechecking(easy, monkeypatch, reference_score, interval: int = 1, online=No
     return tracker
 
 
-def test_without_rechecks_there_is_no_reference_and_the_trace_says_nothing(easy):
-    params = dataclasses.replace(FAST, init_iterations=3, recheck_interval=0)
+@pytest.mark.parametrize("wide", [0, 10])
+def test_without_rechecks_there_is_no_reference_and_the_trace_says_nothing(easy, wide):
+    """Rechecks off: accepted boxes are not rechecked; the reference exists only for the
+    frame-wide re-detection (on by default)."""
+    assert TrackerParams().wide_redetect_every == 10
+    params = dataclasses.replace(
+        FAST, init_iterations=3, recheck_interval=0, wide_redetect_every=wide
+    )
     tracker = create_tracker("mt", None, 0, params).tracker
     tracker.initialize(easy.frames[0], Box.from_xywh(*easy.groundtruth[0]))
-    assert tracker._reference is None
+    assert (tracker._reference is None) == (wide == 0)
     for i in range(1, 4):
         ft = tracker.track(easy.frames[i], i)
         assert ft.reference_confidence is None and ft.recheck is None
@@ -774,7 +780,8 @@ def test_recheck_moves_to_what_both_models_accept_and_the_reference_prefers(
 
 def test_a_reference_that_finds_the_target_at_the_box_confirms_it(easy, monkeypatch):
     """The reference doubts the refined box but accepts a candidate overlapping it: the box
-    stays, the frame stores its samples, and the doubt starts over (a search next frame)."""
+    stays, the frame stores its samples, and the doubt starts over (with no wait after a
+    confirmation: a search next frame)."""
     side = xywh_to_cxcywh(easy.groundtruth)[0, 2:].mean()
     refined: list[np.ndarray] = []
 
@@ -784,7 +791,9 @@ def test_a_reference_that_finds_the_target_at_the_box_confirms_it(easy, monkeypa
         d = np.hypot(*(boxes[:, :2] - refined[-1][:2]).T) / side
         return np.where((d > 0.1) & (d < 0.4), 0.95, 0.1)
 
-    tracker = _rechecking(easy, monkeypatch, reference, interval=3, recheck_trans=0.5)
+    tracker = _rechecking(
+        easy, monkeypatch, reference, interval=3, recheck_trans=0.5, recheck_confirm_wait=0
+    )
     for i in (1, 2):
         before = len(tracker._memories.short)
         ft = tracker.track(easy.frames[i], i)
