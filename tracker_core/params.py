@@ -310,6 +310,26 @@ class TrackerParams:
             raise ValueError(f"bfloat16 must be one of {', '.join(BF16_MODES)}")
 
 
+def bf16_native() -> bool:
+    """Whether this CPU multiplies bfloat16 natively (AVX512-BF16 or AMX), where it is ~3x
+    faster than float32; elsewhere it is emulated and slower (TrackerParams.bfloat16)."""
+    import torch
+
+    try:
+        return bool(torch.cpu._is_avx512_bf16_supported() or torch.cpu._is_amx_tile_supported())
+    except AttributeError:  # pragma: no cover - torch-version guard
+        return False
+
+
+def resolve_bfloat16(params: TrackerParams) -> TrackerParams:
+    """``params`` with ``bfloat16="auto"`` replaced by what this CPU runs (BF16_AUTO where
+    it multiplies bfloat16 natively, "off" elsewhere): what a trace header and an
+    evaluation's settings record."""
+    if params.bfloat16 != "auto":
+        return params
+    return dataclasses.replace(params, bfloat16=BF16_AUTO if bf16_native() else "off")
+
+
 def with_overrides(params: TrackerParams, items: list[str] | tuple[str, ...]) -> TrackerParams:
     """``params`` with ``KEY=VALUE`` overrides (``timr track/eval --set``), typed by the field.
 

@@ -56,7 +56,7 @@ from tracker_core.backbones import FeatureMaps
 from tracker_core.boxes import Box, clip_cxcywh, iou_cxcywh
 from tracker_core.memory import FrameSamples, Memories, SampleSet, collect, sample_counts
 from tracker_core.network import TIMRNet
-from tracker_core.params import BF16_AUTO, TrackerParams
+from tracker_core.params import TrackerParams, resolve_bfloat16
 from tracker_core.patches import SearchRegion, as_rgb, padded_size, region_around
 from tracker_core.trace import (
     FrameTrace,
@@ -99,15 +99,6 @@ class _PendingUpdate:
         return dataclasses.replace(self._result, lag_frames=index - self.started)
 
 
-def bf16_native() -> bool:
-    """Whether this CPU multiplies bfloat16 natively (AVX512-BF16 or AMX), where it is ~3x
-    faster than float32; elsewhere it is emulated and slower (TrackerParams.bfloat16)."""
-    try:
-        return bool(torch.cpu._is_avx512_bf16_supported() or torch.cpu._is_amx_tile_supported())
-    except AttributeError:  # pragma: no cover - torch-version guard
-        return False
-
-
 def _training_copy(net: TIMRNet) -> TIMRNet:
     """A copy of ``net`` that shares its frozen trunk, for training on another thread."""
     memo: dict[int, object] = {id(net.backbone): net.backbone}
@@ -134,9 +125,7 @@ class TIMRTracker:
             raise ValueError(
                 f"params mode {self.params.mode!r} != network mode {net.config.mode!r}"
             )
-        if self.params.bfloat16 == "auto":
-            resolved = BF16_AUTO if bf16_native() else "off"
-            self.params = dataclasses.replace(self.params, bfloat16=resolved)
+        self.params = resolve_bfloat16(self.params)  # "auto": what this CPU runs
         self._mine_bf16 = self.params.bfloat16 in ("mining", "training")
         self._train_bf16 = self.params.bfloat16 == "training"
         self.net = net

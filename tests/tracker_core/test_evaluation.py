@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import functools
 import importlib.util
 import json
@@ -400,3 +401,17 @@ def test_real_sequences_csrt_kcf(tmp_path: Path) -> None:
         assert len(tracker["sequences"]) == 11
         assert 0.3 < tracker["auc"] <= 1.0 and tracker["fps"] > 0
     assert _is_png(out / "success.png")
+
+
+@pytest.mark.parametrize("native", [True, False])
+def test_a_unit_s_settings_record_what_bfloat16_auto_runs_on_this_cpu(monkeypatch, native):
+    """A result made with native bfloat16 is not one made without: resuming on the other
+    kind of CPU reruns it."""
+    import tracker_core.params as params_module
+    from tracker_core.evaluation import WorkUnit
+
+    monkeypatch.setattr(params_module, "bf16_native", lambda: native)
+    unit = WorkUnit("timr-mt", "/data", "Dog1", 0, "otb", None, None, None, 0)
+    assert unit.settings()["timr_params"]["bfloat16"] == ("training" if native else "off")
+    off = dataclasses.replace(unit, timr_params=TrackerParams(bfloat16="off"))
+    assert off.settings()["timr_params"]["bfloat16"] == "off"

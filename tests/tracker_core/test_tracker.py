@@ -183,9 +183,9 @@ def test_hard_negatives_are_scored_once_per_rescore_period(
 
 @pytest.mark.parametrize("native", [True, False])
 def test_bfloat16_auto_is_training_where_the_cpu_multiplies_it_natively(easy, monkeypatch, native):
-    import tracker_core.tracker as tracker_module
+    import tracker_core.params as params_module
 
-    monkeypatch.setattr(tracker_module, "bf16_native", lambda: native)
+    monkeypatch.setattr(params_module, "bf16_native", lambda: native)
     tracker = create_tracker("mt", None, 0, dataclasses.replace(FAST, bfloat16="auto")).tracker
     assert tracker.params.bfloat16 == ("training" if native else "off")  # what ran is recorded
     assert TrackerParams().bfloat16 == "auto"
