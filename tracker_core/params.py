@@ -182,8 +182,9 @@ class TrackerParams:
     # (kept for this even with rechecks off) and, where it scores at least
     # ``recheck_accept``, by the online model; the best by the reference among those the
     # online model accepts becomes the box (that frame stores no samples). 0: off. 10
-    # (round 10): validation 0.659 +- 0.008 against 0.657 +- 0.006 (Human3 seed 1 0.11 ->
-    # 0.16, the other 32 tracks identical; 5 scored the same).
+    # (round 10): validation 0.662 +- 0.013 against 0.657 +- 0.006 (Human3 seed 1 0.11 ->
+    # 0.28, the other 32 tracks identical; over the whole frame 0.16, every 5th the same);
+    # on data/eval it moved no box.
     wide_redetect_every: int = 10
     wide_redetect_step: float = 0.25
     wide_redetect_span: float = 8.0
@@ -215,7 +216,10 @@ class TrackerParams:
     # "training": the SGD steps' forward and backward too (mixed precision: the weights
     # and their updates stay float32); "off": float32 everywhere; "auto": BF16_AUTO on such
     # a CPU, "off" elsewhere (the tracker resolves it: its params, and a trace header,
-    # record what ran). Tracking's own scores are float32 in every mode.
+    # record what ran). Tracking's own scores are float32 in every mode. Round 10: the
+    # update thread 9.5-9.9 -> 6.0-6.6 ms a frame, ratio to CSRT 0.57 -> 0.61-0.64;
+    # validation 0.657 +- 0.006 against 0.661 +- 0.005 in float32, data/eval MT +0.014, ST
+    # -0.019 (a change of float sums, of no sign we can tell).
     bfloat16: str = "auto"
     # --- optimiser (3.5.5): SGD, momentum 0.9, weight decay 0.0005, lr 0.001. The first
     # frame uses 0.002 for 60 iterations (ours): a random conv4-fc5 has to learn from scratch
