@@ -778,22 +778,29 @@ def test_recheck_moves_to_what_both_models_accept_and_the_reference_prefers(
     assert back.reference_confidence == ft.reference_confidence
 
 
-def test_a_reference_that_finds_the_target_at_the_box_confirms_it(easy, monkeypatch):
-    """The reference doubts the refined box but accepts a candidate overlapping it: the box
-    stays, the frame stores its samples, and the doubt starts over (with no wait after a
-    confirmation: a search next frame)."""
+def _confirming(easy, monkeypatch, wait: int):
+    """A rechecking tracker (every 3rd doubted frame, ±0.5 sides) whose reference doubts
+    every refined box (the one box it is asked about alone) and accepts boxes 0.1-0.4
+    sides beside it: each search confirms the box; ``recheck_confirm_wait`` ``wait``."""
     side = xywh_to_cxcywh(easy.groundtruth)[0, 2:].mean()
     refined: list[np.ndarray] = []
 
-    def reference(boxes):  # accepts boxes 0.1-0.4 sides off the refined box, not the box
+    def reference(boxes):
         if len(boxes) == 1:
             refined.append(boxes[0])
         d = np.hypot(*(boxes[:, :2] - refined[-1][:2]).T) / side
         return np.where((d > 0.1) & (d < 0.4), 0.95, 0.1)
 
-    tracker = _rechecking(
-        easy, monkeypatch, reference, interval=3, recheck_trans=0.5, recheck_confirm_wait=0
+    return _rechecking(
+        easy, monkeypatch, reference, interval=3, recheck_trans=0.5, recheck_confirm_wait=wait
     )
+
+
+def test_a_reference_that_finds_the_target_at_the_box_confirms_it(easy, monkeypatch):
+    """The reference doubts the refined box but accepts a candidate overlapping it: the box
+    stays, the frame stores its samples, and the doubt starts over (with no wait after a
+    confirmation: a search next frame)."""
+    tracker = _confirming(easy, monkeypatch, wait=0)
     for i in (1, 2):
         before = len(tracker._memories.short)
         ft = tracker.track(easy.frames[i], i)
@@ -805,18 +812,7 @@ def test_a_reference_that_finds_the_target_at_the_box_confirms_it(easy, monkeypa
 def test_after_a_confirmation_the_wait_skips_that_many_doubted_frames(easy, monkeypatch):
     """recheck_confirm_wait 2: a search confirms the box, the next two doubted frames do not
     search, the third does (and confirms again)."""
-    side = xywh_to_cxcywh(easy.groundtruth)[0, 2:].mean()
-    refined: list[np.ndarray] = []
-
-    def reference(boxes):  # doubts every refined box, accepts boxes just beside it
-        if len(boxes) == 1:
-            refined.append(boxes[0])
-        d = np.hypot(*(boxes[:, :2] - refined[-1][:2]).T) / side
-        return np.where((d > 0.1) & (d < 0.4), 0.95, 0.1)
-
-    tracker = _rechecking(
-        easy, monkeypatch, reference, interval=3, recheck_trans=0.5, recheck_confirm_wait=2
-    )
+    tracker = _confirming(easy, monkeypatch, wait=2)
     traces = [tracker.track(easy.frames[i], i) for i in range(1, 8)]
     assert all(ft.reference_confidence == pytest.approx(0.1) for ft in traces)
     searched = [ft.recheck is not None and ft.recheck.confirmed for ft in traces]
