@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import math
 from collections.abc import Iterable, Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -109,6 +110,11 @@ class RecheckTrace:
     # how many rechecks in a row (this one included) found the target at this place
     # elsewhere; the box moves at TrackerParams.recheck_sightings (0: none found elsewhere)
     sightings: int = 0
+
+    @property
+    def frame_wide(self) -> bool:
+        """The frame-wide search of a failed frame (``search_scale`` inf), not a recheck."""
+        return math.isinf(self.search_scale)
 
     def to_json(self) -> dict[str, Any]:
         return {

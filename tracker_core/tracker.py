@@ -126,8 +126,6 @@ class TIMRTracker:
                 f"params mode {self.params.mode!r} != network mode {net.config.mode!r}"
             )
         self.params = resolve_bfloat16(self.params)  # "auto": what this CPU runs
-        self._mine_bf16 = self.params.bfloat16 in ("mining", "training")
-        self._train_bf16 = self.params.bfloat16 == "training"
         self.net = net
         # what online updates train: ``net`` itself, or (update_lag > 0) a copy trained on the
         # update thread whose weights are copied into ``net`` when they take over
@@ -816,18 +814,13 @@ class TIMRTracker:
             self._recheck_rng, typical, p.recheck_candidates, p.recheck_trans, p.candidate_scale
         )
         cand = clip_cxcywh(np.vstack([typical[None], cand]), w, h)
-        # its own region at the typical size's scale (the frame's regions stay as they were,
-        # so the samples this frame stores do not depend on the search); candidates beyond
-        # its capped size would read the map's border and are left out
-        wide = _FrameFeatures(ff.frame, typical, [])
-        region, _ = self._new_region(wide, cand, p.max_region_px)
-        cand = cand[region.covers(cand, tolerance=0.5, cell_stride=p.cell_stride)]
+        # its own region at the typical size's scale (the samples this frame stores do not
+        # depend on the search)
+        wide, cand = self._own_region(ff, typical, cand)
         if not len(cand):  # (a lopsided span at the frame's edge): nothing to score
-            ff.seconds += wide.seconds
             none = np.zeros(0, np.float32)
             return RecheckTrace(cand, none, none, -1, p.recheck_trans), -1
         cand, live, ref, best = self._both_score([(wide, cand)])
-        ff.seconds += wide.seconds
         overlap = float(iou_cxcywh(cand[best : best + 1], box[None])[0]) if best >= 0 else 0.0
         here = overlap >= p.recheck_overlap
         trace = RecheckTrace(
@@ -839,6 +832,23 @@ class TIMRTracker:
             confirmed=here,
         )
         return trace, best if not here else -1
+
+    def _own_region(
+        self,
+        ff: _FrameFeatures,
+        reference: np.ndarray,
+        boxes: np.ndarray,
+        margin: int | None = None,
+    ) -> tuple[_FrameFeatures, np.ndarray]:
+        """A region of ``ff``'s frame of its own, at ``reference``'s scale, covering ``boxes``
+        (the frame's regions, and so the samples it stores, stay as they were); -> (its
+        features, the boxes it covers: beyond its capped size a box would read the map's
+        border). Its trunk time counts in ``ff``'s."""
+        own = _FrameFeatures(ff.frame, reference, [])
+        region, _ = self._new_region(own, boxes, self.params.max_region_px, margin)
+        ff.seconds += own.seconds
+        keep = region.covers(boxes, tolerance=0.5, cell_stride=self.params.cell_stride)
+        return own, boxes[keep]
 
     def _both_score(
         self, groups: list[tuple[_FrameFeatures, np.ndarray]]
@@ -913,10 +923,8 @@ class TIMRTracker:
         groups: list[tuple[_FrameFeatures, np.ndarray]] = []
         for key in np.unique(keys, axis=0):
             group = grid[(keys == key).all(axis=1)]
-            tile_ff = _FrameFeatures(ff.frame, np.concatenate([group[:, :2].mean(0), size]), [])
-            region, _ = self._new_region(tile_ff, group, p.max_region_px, margin=0)
-            ff.seconds += tile_ff.seconds
-            group = group[region.covers(group, tolerance=0.5, cell_stride=p.cell_stride)]
+            centre = np.concatenate([group[:, :2].mean(0), size])
+            tile_ff, group = self._own_region(ff, centre, group, margin=0)
             if len(group):
                 groups.append((tile_ff, group))
         none = np.zeros(0, np.float32)
@@ -1028,14 +1036,14 @@ class TIMRTracker:
             if it % every == 0:
                 todo = torch.unique(torch.cat([d[2] for d in draws[it : it + every]]))
                 feats = data.negatives[todo].float()
-                neg_scores[todo] = self._score(feats, net, self._mine_bf16)[1]
+                neg_scores[todo] = self._score(feats, net, p.bfloat16 != "off")[1]
             hard = pool[neg_scores[pool].topk(min(p.hard_negatives, len(pool))).indices]
             self._set_training(net, True)
             n_ti = len(ti)
             batch = torch.cat(
                 [data.transform_features[ti], data.positives[pi], data.negatives[hard]]
             ).float()
-            with torch.autocast("cpu", dtype=torch.bfloat16, enabled=self._train_bf16):
+            with torch.autocast("cpu", dtype=torch.bfloat16, enabled=p.bfloat16 == "training"):
                 trans_logits, conf_logits = net(batch)
             trans_logits, conf_logits = trans_logits.float(), conf_logits.float()
             labels = data.transform_labels[ti]

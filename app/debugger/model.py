@@ -160,8 +160,7 @@ def find_failures(
         if ft.redetection is not None:
             reasons.append("re-detection")
         if ft.recheck is not None and ft.recheck.chosen >= 0:
-            wide = math.isinf(ft.recheck.search_scale)
-            reasons.append("frame-wide find" if wide else "recheck move")
+            reasons.append("frame-wide find" if ft.recheck.frame_wide else "recheck move")
         contiguous = prev_index is not None and index == prev_index + 1
         if contiguous and prev_box is not None and _jumped(prev_box, box, criteria):
             reasons.append("box jump")

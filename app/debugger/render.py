@@ -10,7 +10,6 @@ recheck's candidates (``recheck_interval``) the same way by the reference model'
 
 from __future__ import annotations
 
-import math
 import time
 from typing import TYPE_CHECKING, Any
 
@@ -206,7 +205,7 @@ def _recheck_text(ft: Any) -> list[str]:
     if rc is None or not len(rc.scores):
         return lines
     best = int(np.argmax(rc.reference_scores))
-    frame_wide = math.isinf(rc.search_scale)
+    frame_wide = rc.frame_wide
     if frame_wide:
         head = f"frame-wide search over {len(rc.scores)} candidates: "
     else:

@@ -408,10 +408,9 @@ class TraceRecorder:
         rec.log("confidence/threshold", rr.Scalars(self.options.confidence_threshold))
         rec.log("iterations", rr.Scalars(ft.n_iterations))
         rd, rc = ft.redetection, ft.recheck
-        # a frame-wide search after a failed re-detection: its candidates are the ones shown
-        wide = rc is not None and len(rc.scores) > 0 and bool(np.isinf(rc.search_scale))
+        searched = rc is not None and len(rc.scores) > 0
         if rd is not None:
-            if not wide:
+            if not searched:  # a frame-wide search after it: its candidates are the ones shown
                 self._log_candidates(rd.candidates, rd.scores, rd.chosen)
             best = float(rd.scores[rd.chosen]) if len(rd.scores) else float("nan")
             self._event(
@@ -419,40 +418,34 @@ class TraceRecorder:
                 f"(search scale {rd.search_scale:.2f}), best score {best:.3f}",
                 "WARN",
             )
-        if wide:
+        if searched:
             assert rc is not None
             self._log_candidates(rc.candidates, rc.reference_scores, rc.chosen)
             k = rc.chosen if rc.chosen >= 0 else int(np.argmax(rc.reference_scores))
-            online = float(rc.scores[k])
-            conf = "not scored" if np.isnan(online) else f"{online:.3f}"
-            self._event(
-                f"frame {f}: frame-wide search over {len(rc.scores)} candidates "
-                f"{'found the target at' if rc.chosen >= 0 else 'found nothing; best'} a "
-                f"candidate at confidence {conf}, reference {float(rc.reference_scores[k]):.3f}",
-                "WARN" if rc.chosen >= 0 else "INFO",
-            )
-        elif rc is not None and len(rc.scores):
-            self._log_candidates(rc.candidates, rc.reference_scores, rc.chosen)
-            k = rc.chosen if rc.chosen >= 0 else int(np.argmax(rc.reference_scores))
-            what = (
-                "moved the box to"
-                if rc.chosen >= 0
-                else "confirmed the box with"
-                if rc.confirmed
-                else f"kept the box (sighting {rc.sightings} in a row elsewhere):"
-                if rc.sightings
-                else "kept the box; best"
-            )
-            ref = "?" if ft.reference_confidence is None else f"{ft.reference_confidence:.3f}"
             online = float(rc.scores[k])  # NaN: below the reference's bar, not scored online
-            conf = "not scored" if np.isnan(online) else f"{online:.3f}"
-            self._event(
-                f"frame {f}: the reference model doubted the box ({ref}); "
-                f"recheck over {len(rc.scores)} candidates "
-                f"{what} a candidate at confidence {conf}, reference "
-                f"{float(rc.reference_scores[k]):.3f}",
-                "WARN" if rc.chosen >= 0 else "INFO",
+            found = (
+                f"a candidate at confidence {'not scored' if np.isnan(online) else f'{online:.3f}'}"
             )
+            found += f", reference {float(rc.reference_scores[k]):.3f}"
+            if rc.frame_wide:
+                what = "found the target at" if rc.chosen >= 0 else "found nothing; best"
+                text = f"frame-wide search over {len(rc.scores)} candidates {what} {found}"
+            else:
+                what = (
+                    "moved the box to"
+                    if rc.chosen >= 0
+                    else "confirmed the box with"
+                    if rc.confirmed
+                    else f"kept the box (sighting {rc.sightings} in a row elsewhere):"
+                    if rc.sightings
+                    else "kept the box; best"
+                )
+                ref = "?" if ft.reference_confidence is None else f"{ft.reference_confidence:.3f}"
+                text = (
+                    f"the reference model doubted the box ({ref}); "
+                    f"recheck over {len(rc.scores)} candidates {what} {found}"
+                )
+            self._event(f"frame {f}: {text}", "WARN" if rc.chosen >= 0 else "INFO")
         if ft.failed:
             self._event(
                 f"frame {f}: failure, confidence {ft.confidence:.3f} "

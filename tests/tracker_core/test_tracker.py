@@ -899,8 +899,8 @@ def test_a_recheck_whose_region_covers_no_candidate_finds_nothing(easy, monkeypa
     tracker = _rechecking(easy, monkeypatch, lambda b: np.full(len(b), 0.1))
     new_region = tracker._new_region
 
-    def covering_nothing(ff, boxes, max_px):
-        region, maps = new_region(ff, boxes, max_px)
+    def covering_nothing(ff, boxes, max_px, margin=None):
+        region, maps = new_region(ff, boxes, max_px, margin)
         monkeypatch.setattr(type(region), "covers", lambda *a, **k: np.zeros(len(boxes), bool))
         return region, maps
 
