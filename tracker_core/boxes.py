@@ -107,12 +107,15 @@ def iou_cxcywh(a: np.ndarray, b: np.ndarray) -> np.ndarray:
 
     Boxes with zero or negative area (NaN rows included) give IoU 0.
     """
+    # np.maximum(x, 0) rather than np.clip: the same values, without clip's Python layers
+    # (this runs for every batch of samples drawn)
     xa, xb = cxcywh_to_xyxy(a), cxcywh_to_xyxy(b)
-    lt = np.maximum(xa[:, :2], xb[:, :2])
-    rb = np.minimum(xa[:, 2:], xb[:, 2:])
-    inter = np.prod(np.clip(rb - lt, 0, None), axis=1)
-    area_a = np.clip(xa[:, 2] - xa[:, 0], 0, None) * np.clip(xa[:, 3] - xa[:, 1], 0, None)
-    area_b = np.clip(xb[:, 2] - xb[:, 0], 0, None) * np.clip(xb[:, 3] - xb[:, 1], 0, None)
+    overlap = np.maximum(np.minimum(xa[:, 2:], xb[:, 2:]) - np.maximum(xa[:, :2], xb[:, :2]), 0)
+    inter = overlap[:, 0] * overlap[:, 1]
+    side_a = np.maximum(xa[:, 2:] - xa[:, :2], 0)
+    side_b = np.maximum(xb[:, 2:] - xb[:, :2], 0)
+    area_a = side_a[:, 0] * side_a[:, 1]
+    area_b = side_b[:, 0] * side_b[:, 1]
     union = area_a + area_b - inter
     with np.errstate(invalid="ignore", divide="ignore"):
         iou = np.where(union > 0, inter / np.where(union > 0, union, 1.0), 0.0)

@@ -21,6 +21,7 @@ Multi-domain offline training keeps one head set (fc6-fc9) per training sequence
 from __future__ import annotations
 
 import dataclasses
+import functools
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -147,6 +148,30 @@ def make_backbone(config: ModelConfig) -> Backbone | LiteBackbone:
     return LiteBackbone(BACKBONES[config.backbone])
 
 
+@functools.cache
+def onednn_linear_available() -> bool:
+    """Whether this torch has oneDNN's fused linear (``torch.ops.mkldnn._linear_pointwise``)."""
+    return torch.backends.mkldnn.is_available() and hasattr(torch.ops.mkldnn, "_linear_pointwise")
+
+
+def linear(layer: nn.Linear, x: torch.Tensor, onednn: bool = False) -> torch.Tensor:
+    """``layer(x)``; with ``onednn``, a float32 batch of 4 rows or more outside autograd and
+    autocast runs on oneDNN's GEMM instead of MKL's. The sums differ in the last bits. On
+    this team's AMD machine (conv4, 1368 -> 512, one thread) oneDNN takes 0.09 / 0.11 /
+    0.40 ms for 4 / 8 / 64 rows against MKL's 0.10 / 0.15 / 0.81, and MKL is as fast or
+    faster on 1-2 rows."""
+    if (
+        onednn
+        and len(x) >= 4
+        and x.dtype == torch.float32
+        and not torch.is_grad_enabled()
+        and not torch.is_autocast_enabled("cpu")
+        and onednn_linear_available()
+    ):
+        return torch.ops.mkldnn._linear_pointwise(x, layer.weight, layer.bias, "none", [], "")
+    return layer(x)
+
+
 class TIMRNet(nn.Module):
     def __init__(self, config: ModelConfig) -> None:
         super().__init__()
@@ -168,6 +193,17 @@ class TIMRNet(nn.Module):
         self.dropout_generator = torch.Generator().manual_seed(0)
         self.reset_heads(torch.Generator().manual_seed(0))
 
+    def train(self, mode: bool = True) -> TIMRNet:
+        """Train (dropout on) or eval mode for conv4-fc9. The backbone has no layer that
+        depends on it (LRN, pooling, folded BatchNorm) and is not walked: the walk over the
+        trunk's ~40 modules took ~0.5 ms a frame on the update thread, which toggles the
+        mode around every hard-negative scoring."""
+        self.training = mode
+        for module in self.children():
+            if module is not self.backbone:
+                module.train(mode)
+        return self
+
     @property
     def vgg_backbone(self) -> Backbone:
         """The VGG-M conv1-conv3 (random init, calibration, MatConvNet import work on it)."""
@@ -182,10 +218,11 @@ class TIMRNet(nn.Module):
                 head.weight.normal_(0.0, 0.01, generator=generator)
                 head.bias.zero_()
 
-    def embed(self, features: torch.Tensor) -> torch.Tensor:
-        """(N, C, 3, 3) cell features -> (N, fc_dim) fc5 activations."""
-        x = F.relu(self.conv4(features.flatten(1)))
-        return F.relu(self.fc5(self.dropout(x)))
+    def embed(self, features: torch.Tensor, onednn: bool = False) -> torch.Tensor:
+        """(N, C, 3, 3) cell features -> (N, fc_dim) fc5 activations (``onednn``: see
+        ``linear``)."""
+        x = F.relu(linear(self.conv4, features.flatten(1), onednn))
+        return F.relu(linear(self.fc5, self.dropout(x), onednn))
 
     def dropout(self, x: torch.Tensor) -> torch.Tensor:
         p = self.config.dropout
@@ -195,15 +232,19 @@ class TIMRNet(nn.Module):
         keep = torch.rand(x.shape, generator=self.dropout_generator) >= p
         return x * keep * (1.0 / (1.0 - p))
 
-    def heads(self, embedding: torch.Tensor, domain: int = 0) -> tuple[torch.Tensor, torch.Tensor]:
+    def heads(
+        self, embedding: torch.Tensor, domain: int = 0, onednn: bool = False
+    ) -> tuple[torch.Tensor, torch.Tensor]:
         """-> (transformation logits (N, groups, actions), confidence logits (N, 2))."""
         x = self.dropout(embedding)
         groups, actions = self.config.head_shape
-        trans = self.transform_heads[domain](x).view(-1, groups, actions)
-        return trans, self.confidence_heads[domain](x)
+        trans = linear(self.transform_heads[domain], x, onednn).view(-1, groups, actions)
+        return trans, linear(self.confidence_heads[domain], x, onednn)
 
-    def forward(self, features: torch.Tensor, domain: int = 0) -> tuple[torch.Tensor, torch.Tensor]:
-        return self.heads(self.embed(features), domain)
+    def forward(
+        self, features: torch.Tensor, domain: int = 0, onednn: bool = False
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        return self.heads(self.embed(features, onednn), domain, onednn)
 
     def online_parameters(self) -> list[nn.Parameter]:
         """conv4-fc9: what online adaptation trains (conv1-conv3 stay fixed)."""

@@ -188,6 +188,15 @@ class TrackerParams:
     wide_redetect_every: int = 10
     wide_redetect_step: float = 0.25
     wide_redetect_span: float = 8.0
+    # ours (round 11): the same frame-wide search when the reference keeps doubting a box
+    # the online model accepts: on every ``wide_recheck_every``-th recheck of a doubt that
+    # found nothing near the box (data/train Human3 seed 0: from frame 20 the online model
+    # scores a wrong box 0.8-1.0 and the reference 0.0-0.1 for the rest of the sequence, so
+    # the tracker never fails and the re-detection's search never runs); its find becomes
+    # the box at once, as a frame-wide re-detection's. 0: off.
+    wide_recheck_every: int = 0
+    wide_refine_top: int = 0
+    wide_refine_samples: int = 64
     # ours (speed): >0 trains every online update on a second thread, on a copy of conv4-fc9,
     # while tracking goes on with the current weights; a periodic update's weights take over
     # this many frames after its memory was collected, a failure update's on the next frame
@@ -221,6 +230,10 @@ class TrackerParams:
     # validation 0.657 +- 0.006 against 0.661 +- 0.005 in float32, data/eval MT +0.014, ST
     # -0.019 (a change of float sums, of no sign we can tell).
     bfloat16: str = "auto"
+    # ours (round 11, speed): float32 scoring of 4 boxes or more (the proposals, rechecks,
+    # re-detection, mining) on oneDNN's GEMM instead of MKL's (network.linear): ~2x faster
+    # on this AMD machine from 8 rows up, the sums different in the last bits.
+    onednn_scoring: bool = True
     # --- optimiser (3.5.5): SGD, momentum 0.9, weight decay 0.0005, lr 0.001. The first
     # frame uses 0.002 for 60 iterations (ours): a random conv4-fc5 has to learn from scratch
     # there (0.001/30 left the heads near chance, 0.005 was unstable on small targets);
@@ -301,6 +314,10 @@ class TrackerParams:
             raise ValueError("recheck_overlap must be in (0, 1] and recheck_sightings >= 1")
         if self.recheck_confirm_wait < 0:
             raise ValueError("recheck_confirm_wait must be >= 0")
+        if self.wide_recheck_every < 0:
+            raise ValueError("wide_recheck_every must be >= 0")
+        if self.wide_refine_top < 0 or self.wide_refine_samples < 1:
+            raise ValueError("wide_refine_top must be >= 0 and wide_refine_samples >= 1")
         if (
             self.wide_redetect_every < 0
             or min(self.wide_redetect_step, self.wide_redetect_span) <= 0

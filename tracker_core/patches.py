@@ -197,7 +197,11 @@ class SearchRegion:
         self, boxes: np.ndarray, tolerance: float = 1e-6, cell_stride: float = CROP_CELL_STRIDE
     ) -> np.ndarray:
         """(N,) True where all 3x3 cells of a box lie inside the dense map."""
-        g = self.cell_grid(boxes, cell_stride)
+        return self.inside(self.cell_grid(boxes, cell_stride), tolerance)
+
+    def inside(self, grid: np.ndarray, tolerance: float = 1e-6) -> np.ndarray:
+        """(N,) True where all cells of a ``cell_grid`` lie inside the dense map."""
+        g = grid
         cols, rows = self.cells
         inside_x = (g[..., 0] >= -tolerance) & (g[..., 0] <= cols - 1 + tolerance)
         inside_y = (g[..., 1] >= -tolerance) & (g[..., 1] <= rows - 1 + tolerance)

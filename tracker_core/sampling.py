@@ -160,6 +160,16 @@ def grid_samples(
     return out
 
 
+def first_of_each(classes: np.ndarray, need: np.ndarray) -> np.ndarray:
+    """Indices of the first ``need[c]`` entries of each class ``c`` in ``classes``, class by
+    class in ascending order, each class's in the order drawn (one pass: no loop over the
+    classes, which cost ~0.1 ms a frame in the memory stage)."""
+    by_class = np.argsort(classes, kind="stable")
+    ordered = classes[by_class]
+    rank = np.arange(len(ordered)) - np.searchsorted(ordered, ordered)
+    return by_class[rank < need[ordered]]
+
+
 def transform_batch(
     rng: np.random.Generator,
     reference: np.ndarray,
@@ -197,11 +207,10 @@ def transform_batch(
         else:
             labels = st_labels(cand, reference, sigma)[:, None]
             cls = labels[:, 0]
-        for c in np.flatnonzero(need):
-            idx = np.flatnonzero(cls == c)[: need[c]]
-            picked_s.append(cand[idx])
-            picked_l.append(labels[idx])
-            need[c] -= len(idx)
+        idx = first_of_each(cls, need)
+        picked_s.append(cand[idx])
+        picked_l.append(labels[idx])
+        need -= np.bincount(cls[idx], minlength=n_classes)
     samples = np.concatenate(picked_s) if picked_s else np.empty((0, 4))
     labels = np.concatenate(picked_l) if picked_l else np.empty((0, 1), dtype=np.int64)
     short = n - len(samples)

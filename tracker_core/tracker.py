@@ -164,6 +164,7 @@ class TIMRTracker:
         # recheck_sightings: where the last rechecks found the target elsewhere, how often
         self._sighting: np.ndarray | None = None
         self._sightings = 0
+        self._blank_rechecks = 0  # wide_recheck_every: rechecks of the doubt that found nothing
         self._memories = Memories(
             self.params.short_memory_frames,
             self.params.long_memory_frames,
@@ -201,8 +202,9 @@ class TIMRTracker:
         boxes = np.asarray(boxes, dtype=np.float64).reshape(-1, 4)
         stride = self.params.cell_stride
         for region, fmaps in reversed(ff.regions):
-            if region.covers(boxes, tolerance=0.5, cell_stride=stride).all():
-                return fmaps.sample(region.cell_grid(boxes, stride))
+            grid = region.cell_grid(boxes, stride)
+            if region.inside(grid, tolerance=0.5).all():
+                return fmaps.sample(grid)
         region, fmaps = self._new_region(ff, boxes, self.params.max_region_px)
         return fmaps.sample(region.cell_grid(boxes, stride))
 
@@ -237,8 +239,7 @@ class TIMRTracker:
 
     @staticmethod
     def _set_training(net: TIMRNet, training: bool) -> None:
-        """``net.train(training)`` only on a change: the recursive call over the trunk's
-        modules cost ~3 ms a frame when made before every scoring."""
+        """``net.train(training)`` only on a change (it walks conv4-fc9's modules)."""
         if net.training != training:
             net.train(training)
 
@@ -251,7 +252,7 @@ class TIMRTracker:
         net = net or self.net
         self._set_training(net, False)
         with torch.autocast("cpu", dtype=torch.bfloat16, enabled=bf16):
-            trans, conf = net(feats)
+            trans, conf = net(feats, onednn=self.params.onednn_scoring)
         return trans.float().softmax(dim=-1), conf.float().softmax(dim=-1)[:, 1]
 
     def _publish(self) -> None:
@@ -783,6 +784,13 @@ class TIMRTracker:
             return reference, recheck
         if best < 0:
             self._sighting, self._sightings = None, 0
+            self._blank_rechecks += 1
+            every = p.wide_recheck_every
+            if every and self._blank_rechecks % every == 0:
+                wide = self._search_frame(ff, box)
+                if wide.chosen >= 0:
+                    self._forget_doubt()
+                return reference, wide
             return reference, recheck
         seen = recheck.candidates[best]
         again = self._sighting is not None and (
@@ -800,6 +808,7 @@ class TIMRTracker:
 
     def _forget_doubt(self) -> None:
         self._doubt_streak, self._sighting, self._sightings = 0, None, 0
+        self._blank_rechecks = 0
 
     def _recheck(self, ff: _FrameFeatures, box: np.ndarray) -> tuple[RecheckTrace, int]:
         """Score boxes at the target's typical size around ``box`` with the reference (and
@@ -927,6 +936,8 @@ class TIMRTracker:
             tile_ff, group = self._own_region(ff, centre, group, margin=0)
             if len(group):
                 groups.append((tile_ff, group))
+        if groups and p.wide_refine_top:
+            groups += self._finer(ff, groups)
         none = np.zeros(0, np.float32)
         cand, live, ref, best = (
             self._both_score(groups) if groups else (np.zeros((0, 4)), none, none, -1)
@@ -938,6 +949,28 @@ class TIMRTracker:
             chosen=best,
             search_scale=float("inf"),
         )
+
+    def _finer(
+        self, ff: _FrameFeatures, groups: list[tuple[_FrameFeatures, np.ndarray]]
+    ) -> list[tuple[_FrameFeatures, np.ndarray]]:
+        """``wide_refine_top``: around each of the grid's boxes the reference scores highest,
+        ``wide_refine_samples`` boxes within a quarter of a side and 10 % of the size (and
+        aspect), in a region of their own each."""
+        p = self.params
+        w, h = self._frame_size
+        boxes = np.vstack([g for _, g in groups])
+        ref = torch.cat([self._score(self._features(f, g), self._reference)[1] for f, g in groups])
+        out = []
+        for k in ref.argsort(descending=True)[: p.wide_refine_top].tolist():
+            centre = boxes[k]
+            near = sampling.uniform_samples(
+                self._recheck_rng, centre, p.wide_refine_samples, 0.25, 1.1, aspect=1.1
+            )
+            near = clip_cxcywh(near, w, h)
+            own, near = self._own_region(ff, centre, near, margin=1)
+            if len(near):
+                out.append((own, near))
+        return out
 
     def _redetect(self, ff: _FrameFeatures, around: np.ndarray) -> RedetectionTrace:
         """Line 17: score Gaussian candidates around the last estimate, widening if lost;

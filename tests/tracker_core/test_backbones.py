@@ -149,6 +149,22 @@ def test_sample_cells_matches_the_map_on_integer_cells() -> None:
     torch.testing.assert_close(out[0], fmap[0, :, 2:5, 1:4])
 
 
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+def test_sample_cells_normalises_the_grid_as_torch_does(dtype) -> None:
+    """The grid is normalised in numpy: the same samples, bit for bit, as torch's ops on it."""
+    rng = np.random.default_rng(0)
+    fmap = torch.randn(1, 7, 13, 17, dtype=dtype)
+    grid = rng.uniform(-2.0, 18.0, (40, 3, 3, 2))
+    g = torch.as_tensor(grid, dtype=dtype)
+    norm = torch.empty_like(g)
+    norm[..., 0] = g[..., 0] * (2.0 / 16) - 1.0
+    norm[..., 1] = g[..., 1] * (2.0 / 12) - 1.0
+    flat = norm.permute(1, 0, 2, 3).reshape(1, 3, 40 * 3, 2)
+    expected = F.grid_sample(fmap, flat, mode="bilinear", padding_mode="border", align_corners=True)
+    expected = expected.view(7, 3, 40, 3).permute(2, 0, 1, 3)
+    assert torch.equal(sample_cells(fmap, grid), expected)
+
+
 def test_lite_regions_grow_in_aligned_steps() -> None:
     ref = np.array([200.0, 150.0, 60.0, 80.0])
     region = region_around(ref, None, 6, 427, geometry=LITE_GEOMETRY)

@@ -20,9 +20,11 @@ from tracker_core.network import (
     TIMRNet,
     build_network,
     calibrate_backbone,
+    linear,
     load_checkpoint,
     local_response_norm,
     max_pool_3x3,
+    onednn_linear_available,
     random_backbone_init,
     save_checkpoint,
     to_input,
@@ -177,6 +179,39 @@ def test_forward_shapes(mode: str, trans_shape: tuple[int, int], n: int) -> None
     assert conf.shape == (n, 2)
     emb = model.embed(torch.rand(n, *FEATURE_SHAPE))
     assert emb.shape == (n, 512) and (emb >= 0).all()
+
+
+def test_onednn_scoring_matches_the_layers_and_falls_back_where_it_does_not_apply() -> None:
+    model = _net()
+    feats = torch.rand(64, *FEATURE_SHAPE)
+    with torch.no_grad():
+        plain = model(feats)
+        fast = model(feats, onednn=True)
+        few = model(feats[:3], onednn=True)  # fewer than 4 rows: the layers themselves
+        few_plain = model(feats[:3])
+    for a, b in zip(plain, fast, strict=True):
+        torch.testing.assert_close(a, b, rtol=1e-5, atol=1e-5)
+    for a, b in zip(few, few_plain, strict=True):
+        assert torch.equal(a, b)
+    layer = model.conv4
+    x = feats.flatten(1)
+    with torch.no_grad():
+        assert torch.equal(linear(layer, x), layer(x))  # off unless asked
+        with torch.autocast("cpu", dtype=torch.bfloat16):
+            assert linear(layer, x, onednn=True).dtype == torch.bfloat16  # autocast's own path
+    with_grad = linear(layer, x, onednn=True)
+    assert with_grad.requires_grad and torch.equal(with_grad, layer(x))  # training: the layer
+    assert onednn_linear_available()  # this torch has it (else the layers run everywhere)
+
+
+def test_mode_changes_leave_the_backbone_alone() -> None:
+    model = _net()
+    model.backbone.train(False)
+    model.train()
+    assert model.training and model.conv4.training and model.confidence_heads[0].training
+    assert not model.backbone.training and not any(m.training for m in model.backbone.modules())
+    model.eval()
+    assert not model.training and not model.fc5.training
 
 
 def test_domains_have_their_own_heads() -> None:

@@ -21,6 +21,7 @@ from tracker_core.actions import (
 from tracker_core.boxes import MIN_SIZE, iou_cxcywh
 from tracker_core.sampling import (
     MAX_GRID_STEPS,
+    first_of_each,
     gaussian_samples,
     grid_samples,
     iou_filtered,
@@ -159,6 +160,17 @@ def test_st_batch_is_balanced_for_every_seed() -> None:
         if not np.array_equal(counts, _quota(seed, 81, 11)):
             bad.append((seed, counts.tolist()))
     assert bad == []
+
+
+def test_first_of_each_takes_each_classes_first_draws_class_by_class() -> None:
+    rng = _rng(5)
+    for _ in range(200):
+        classes = rng.integers(0, 27, size=rng.integers(0, 120))
+        need = rng.integers(0, 4, size=27)
+        expected = [i for c in range(27) for i in np.flatnonzero(classes == c)[: need[c]]]
+        np.testing.assert_array_equal(first_of_each(classes, need), expected)
+    hand = first_of_each(np.array([2, 0, 2, 2, 0]), np.array([1, 0, 2]))
+    np.testing.assert_array_equal(hand, [1, 0, 2])  # class 0's first, then class 2's two
 
 
 @pytest.mark.parametrize("mode", ["mt", "st"])

@@ -219,8 +219,8 @@ def test_bfloat16_runs_mining_and_training_only_and_keeps_float32_weights(easy, 
     autocast: list[bool] = []
     forward = type(tracker.net).forward
 
-    def watching(net, x):
-        out = forward(net, x)
+    def watching(net, x, **kwargs):
+        out = forward(net, x, **kwargs)
         if torch.is_grad_enabled():  # a training step
             autocast.append(torch.is_autocast_enabled("cpu"))
         return out
@@ -895,6 +895,51 @@ def test_a_lost_target_is_found_anywhere_by_the_frame_wide_search(easy, monkeypa
     assert back.recheck is not None and back.recheck.search_scale == float("inf")
 
 
+def test_a_doubt_whose_rechecks_find_nothing_searches_the_frame_every_nth(easy, monkeypatch):
+    """wide_recheck_every 2: the reference doubts every box and accepts nothing; every 2nd
+    recheck of the doubt (one per doubted frame here) is the frame-wide search."""
+    tracker = _rechecking(easy, monkeypatch, lambda b: np.full(len(b), 0.1), wide_recheck_every=2)
+    traces = [tracker.track(easy.frames[i], i) for i in range(1, 6)]
+    assert all(ft.recheck is not None and ft.recheck.chosen == -1 for ft in traces)
+    assert [ft.recheck.frame_wide for ft in traces] == [False, True, False, True, False]
+    assert TrackerParams().wide_recheck_every == 0  # off by default
+
+
+def test_the_frame_wide_search_refines_around_its_best_boxes(easy, monkeypatch):
+    """The reference peaks between four grid boxes, none of which it accepts: with
+    wide_refine_top 4 boxes drawn around the best grid boxes reach the peak, and the doubted
+    box moves there."""
+    from tracker_core.tracker import _FrameFeatures
+
+    gt = xywh_to_cxcywh(easy.groundtruth)
+    side = gt[0, 2:].mean()
+    probe = _rechecking(easy, monkeypatch, lambda b: np.full(len(b), 0.1))
+    grid = probe._search_frame(_FrameFeatures(easy.frames[1], gt[0], []), gt[0]).candidates
+    far = grid[np.argmax(np.hypot(*(grid[:, :2] - gt[0, :2]).T))]
+    step = probe.params.wide_redetect_step * probe._typical_size().mean()
+    peak = far[:2] - np.sign(far[:2] - gt[0, :2]) * step / 2  # between four grid boxes
+
+    def distance(boxes):
+        return np.hypot(*(boxes[:, :2] - peak).T) / side
+
+    tracker = _rechecking(
+        easy,
+        monkeypatch,
+        lambda b: np.exp(-(distance(b) ** 2) / 0.02),
+        online=lambda b, conf: np.where(distance(b) < 0.3, 0.9, conf),
+        wide_recheck_every=1,
+        wide_refine_top=4,
+        bbox_regression_samples=0,
+    )
+    ft = tracker.track(easy.frames[1], 1)
+    rc = ft.recheck
+    assert rc is not None and rc.frame_wide and rc.chosen >= len(grid)  # a refined box
+    assert rc.reference_scores[: len(grid)].max() < 0.8 <= rc.reference_scores[rc.chosen]
+    assert len(rc.candidates) == len(grid) + 4 * tracker.params.wide_refine_samples
+    np.testing.assert_array_equal(ft.box, rc.candidates[rc.chosen])
+    assert distance(ft.box[None])[0] < 0.1 and not ft.failed
+
+
 def test_a_recheck_whose_region_covers_no_candidate_finds_nothing(easy, monkeypatch):
     tracker = _rechecking(easy, monkeypatch, lambda b: np.full(len(b), 0.1))
     new_region = tracker._new_region
@@ -919,6 +964,9 @@ def test_a_recheck_whose_region_covers_no_candidate_finds_nothing(easy, monkeypa
         ("recheck_sightings", 0),
         ("recheck_confirm_wait", -1),
         ("wide_redetect_every", -1),
+        ("wide_recheck_every", -1),
+        ("wide_refine_top", -1),
+        ("wide_refine_samples", 0),
         ("wide_redetect_step", 0.0),
         ("wide_redetect_span", 0.0),
         ("recheck_overlap", 0.0),
