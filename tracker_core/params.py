@@ -188,14 +188,14 @@ class TrackerParams:
     wide_redetect_every: int = 10
     wide_redetect_step: float = 0.25
     wide_redetect_span: float = 8.0
-    # ours (round 11): the same frame-wide search when the reference keeps doubting a box
-    # the online model accepts: on every ``wide_recheck_every``-th recheck of a doubt that
-    # found nothing near the box (data/train Human3 seed 0: from frame 20 the online model
-    # scores a wrong box 0.8-1.0 and the reference 0.0-0.1 for the rest of the sequence, so
-    # the tracker never fails and the re-detection's search never runs); its find becomes
-    # the box at once, as a frame-wide re-detection's. 0: off.
-    wide_recheck_every: int = 0
-    wide_refine_top: int = 0
+    # ours (round 11): the grid's boxes are a quarter side apart at the typical size, and
+    # the reference model is sharp: on data/train Human3 (seed 0) it scores the grid box
+    # nearest the lost target (IoU 0.6-0.7) 0.0-0.5, below ``recheck_accept``. Around the
+    # ``wide_refine_top`` grid boxes it scores highest, ``wide_refine_samples`` boxes
+    # within a quarter side, 10 % of the size and of the aspect are scored too. 4
+    # (round 11): validation 0.671 +- 0.011 against 0.662 +- 0.013 (Human3 0.155 -> 0.248,
+    # 30 of the 33 tracks identical). 0: the grid alone (round 10).
+    wide_refine_top: int = 4
     wide_refine_samples: int = 64
     # ours (speed): >0 trains every online update on a second thread, on a copy of conv4-fc9,
     # while tracking goes on with the current weights; a periodic update's weights take over
@@ -314,8 +314,6 @@ class TrackerParams:
             raise ValueError("recheck_overlap must be in (0, 1] and recheck_sightings >= 1")
         if self.recheck_confirm_wait < 0:
             raise ValueError("recheck_confirm_wait must be >= 0")
-        if self.wide_recheck_every < 0:
-            raise ValueError("wide_recheck_every must be >= 0")
         if self.wide_refine_top < 0 or self.wide_refine_samples < 1:
             raise ValueError("wide_refine_top must be >= 0 and wide_refine_samples >= 1")
         if (

@@ -164,7 +164,6 @@ class TIMRTracker:
         # recheck_sightings: where the last rechecks found the target elsewhere, how often
         self._sighting: np.ndarray | None = None
         self._sightings = 0
-        self._blank_rechecks = 0  # wide_recheck_every: rechecks of the doubt that found nothing
         self._memories = Memories(
             self.params.short_memory_frames,
             self.params.long_memory_frames,
@@ -784,13 +783,6 @@ class TIMRTracker:
             return reference, recheck
         if best < 0:
             self._sighting, self._sightings = None, 0
-            self._blank_rechecks += 1
-            every = p.wide_recheck_every
-            if every and self._blank_rechecks % every == 0:
-                wide = self._search_frame(ff, box)
-                if wide.chosen >= 0:
-                    self._forget_doubt()
-                return reference, wide
             return reference, recheck
         seen = recheck.candidates[best]
         again = self._sighting is not None and (
@@ -808,7 +800,6 @@ class TIMRTracker:
 
     def _forget_doubt(self) -> None:
         self._doubt_streak, self._sighting, self._sightings = 0, None, 0
-        self._blank_rechecks = 0
 
     def _recheck(self, ff: _FrameFeatures, box: np.ndarray) -> tuple[RecheckTrace, int]:
         """Score boxes at the target's typical size around ``box`` with the reference (and
@@ -955,7 +946,9 @@ class TIMRTracker:
     ) -> list[tuple[_FrameFeatures, np.ndarray]]:
         """``wide_refine_top``: around each of the grid's boxes the reference scores highest,
         ``wide_refine_samples`` boxes within a quarter of a side and 10 % of the size (and
-        aspect), in a region of their own each."""
+        aspect), in a region of their own each (the grid's own scores are taken again with
+        the rest in ``_both_score``: ~1 ms on a search that runs on every 10th failed
+        frame)."""
         p = self.params
         w, h = self._frame_size
         boxes = np.vstack([g for _, g in groups])

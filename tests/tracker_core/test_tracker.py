@@ -823,7 +823,11 @@ def test_the_frame_wide_search_covers_the_whole_frame_at_the_typical_size(easy, 
     from tracker_core.tracker import _FrameFeatures
 
     tracker = _rechecking(
-        easy, monkeypatch, lambda b: np.full(len(b), 0.1), wide_redetect_span=100.0
+        easy,
+        monkeypatch,
+        lambda b: np.full(len(b), 0.1),
+        wide_redetect_span=100.0,
+        wide_refine_top=0,
     )
     box = xywh_to_cxcywh(easy.groundtruth)[0]
     ff = _FrameFeatures(easy.frames[1], box, [])
@@ -845,7 +849,9 @@ def test_the_frame_wide_search_covers_the_whole_frame_at_the_typical_size(easy, 
 def test_the_frame_wide_search_stays_within_its_span_of_the_held_box(easy, monkeypatch):
     from tracker_core.tracker import _FrameFeatures
 
-    tracker = _rechecking(easy, monkeypatch, lambda b: np.full(len(b), 0.1), wide_redetect_span=2.0)
+    tracker = _rechecking(
+        easy, monkeypatch, lambda b: np.full(len(b), 0.1), wide_redetect_span=2.0, wide_refine_top=0
+    )
     box = xywh_to_cxcywh(easy.groundtruth)[0]
     rc = tracker._search_frame(_FrameFeatures(easy.frames[1], box, []), box)
     size = tracker._typical_size()
@@ -895,26 +901,17 @@ def test_a_lost_target_is_found_anywhere_by_the_frame_wide_search(easy, monkeypa
     assert back.recheck is not None and back.recheck.search_scale == float("inf")
 
 
-def test_a_doubt_whose_rechecks_find_nothing_searches_the_frame_every_nth(easy, monkeypatch):
-    """wide_recheck_every 2: the reference doubts every box and accepts nothing; every 2nd
-    recheck of the doubt (one per doubted frame here) is the frame-wide search."""
-    tracker = _rechecking(easy, monkeypatch, lambda b: np.full(len(b), 0.1), wide_recheck_every=2)
-    traces = [tracker.track(easy.frames[i], i) for i in range(1, 6)]
-    assert all(ft.recheck is not None and ft.recheck.chosen == -1 for ft in traces)
-    assert [ft.recheck.frame_wide for ft in traces] == [False, True, False, True, False]
-    assert TrackerParams().wide_recheck_every == 0  # off by default
-
-
 def test_the_frame_wide_search_refines_around_its_best_boxes(easy, monkeypatch):
-    """The reference peaks between four grid boxes, none of which it accepts: with
-    wide_refine_top 4 boxes drawn around the best grid boxes reach the peak, and the doubted
-    box moves there."""
+    """The reference peaks between four grid boxes, none of which it accepts: boxes drawn
+    around the best grid boxes (wide_refine_top, on by default) reach the peak."""
     from tracker_core.tracker import _FrameFeatures
 
+    assert TrackerParams().wide_refine_top == 4
     gt = xywh_to_cxcywh(easy.groundtruth)
     side = gt[0, 2:].mean()
-    probe = _rechecking(easy, monkeypatch, lambda b: np.full(len(b), 0.1))
-    grid = probe._search_frame(_FrameFeatures(easy.frames[1], gt[0], []), gt[0]).candidates
+    frame = _FrameFeatures(easy.frames[1], gt[0], [])
+    probe = _rechecking(easy, monkeypatch, lambda b: np.full(len(b), 0.1), wide_refine_top=0)
+    grid = probe._search_frame(frame, gt[0]).candidates
     far = grid[np.argmax(np.hypot(*(grid[:, :2] - gt[0, :2]).T))]
     step = probe.params.wide_redetect_step * probe._typical_size().mean()
     peak = far[:2] - np.sign(far[:2] - gt[0, :2]) * step / 2  # between four grid boxes
@@ -927,17 +924,13 @@ def test_the_frame_wide_search_refines_around_its_best_boxes(easy, monkeypatch):
         monkeypatch,
         lambda b: np.exp(-(distance(b) ** 2) / 0.02),
         online=lambda b, conf: np.where(distance(b) < 0.3, 0.9, conf),
-        wide_recheck_every=1,
-        wide_refine_top=4,
-        bbox_regression_samples=0,
     )
-    ft = tracker.track(easy.frames[1], 1)
-    rc = ft.recheck
-    assert rc is not None and rc.frame_wide and rc.chosen >= len(grid)  # a refined box
-    assert rc.reference_scores[: len(grid)].max() < 0.8 <= rc.reference_scores[rc.chosen]
+    rc = tracker._search_frame(_FrameFeatures(easy.frames[1], gt[0], []), gt[0])
+    assert rc.frame_wide and rc.chosen >= len(grid)  # a box drawn around the grid's best
+    np.testing.assert_array_equal(rc.candidates[: len(grid)], grid)
     assert len(rc.candidates) == len(grid) + 4 * tracker.params.wide_refine_samples
-    np.testing.assert_array_equal(ft.box, rc.candidates[rc.chosen])
-    assert distance(ft.box[None])[0] < 0.1 and not ft.failed
+    assert rc.reference_scores[: len(grid)].max() < 0.8 <= rc.reference_scores[rc.chosen]
+    assert distance(rc.candidates[rc.chosen : rc.chosen + 1])[0] < 0.1
 
 
 def test_a_recheck_whose_region_covers_no_candidate_finds_nothing(easy, monkeypatch):
@@ -964,7 +957,6 @@ def test_a_recheck_whose_region_covers_no_candidate_finds_nothing(easy, monkeypa
         ("recheck_sightings", 0),
         ("recheck_confirm_wait", -1),
         ("wide_redetect_every", -1),
-        ("wide_recheck_every", -1),
         ("wide_refine_top", -1),
         ("wide_refine_samples", 0),
         ("wide_redetect_step", 0.0),

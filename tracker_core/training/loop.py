@@ -31,6 +31,7 @@ import dataclasses
 import hashlib
 import json
 import logging
+import os
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -160,7 +161,9 @@ def cached_domains(
         )
         log.info("cached %s (%d/%d)", seq.name, k + 1, len(sequences))
     cache_dir.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(path.name + ".tmp")
+    # a name of this process's own: two trainings sharing the cache (MT and ST side by side)
+    # each write the same maps, and the second rename must not find its file taken
+    tmp = path.with_name(f"{path.name}.{os.getpid()}.tmp")
     torch.save(domains, tmp)
     tmp.replace(path)
     return domains
