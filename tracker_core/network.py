@@ -24,7 +24,7 @@ import dataclasses
 import functools
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, cast
 
 import numpy as np
 import torch
@@ -238,8 +238,10 @@ class TIMRNet(nn.Module):
         """-> (transformation logits (N, groups, actions), confidence logits (N, 2))."""
         x = self.dropout(embedding)
         groups, actions = self.config.head_shape
-        trans = linear(self.transform_heads[domain], x, onednn).view(-1, groups, actions)
-        return trans, linear(self.confidence_heads[domain], x, onednn)
+        trans_head = cast(nn.Linear, self.transform_heads[domain])
+        conf_head = cast(nn.Linear, self.confidence_heads[domain])
+        trans = linear(trans_head, x, onednn).view(-1, groups, actions)
+        return trans, linear(conf_head, x, onednn)
 
     def forward(
         self, features: torch.Tensor, domain: int = 0, onednn: bool = False
