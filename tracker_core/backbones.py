@@ -30,18 +30,19 @@ Backbones (``BACKBONES``):
 
 from __future__ import annotations
 
+import copy
 import threading
 import warnings
 from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Protocol
+from typing import Any, Protocol
 
 import numpy as np
 import torch
 import torch.nn.functional as F
 from torch import nn
 
-from tracker_core.efficientnet import LiteTrunk, imagenet_lite0_state, normalise
+from tracker_core.efficientnet import LiteTrunk, imagenet_lite0_state, normalise, split_at_first_tap
 from tracker_core.patches import MapGeometry
 
 #: Finest map at stride 8 with cell c centred on input pixel 8c; regions grow in steps of
@@ -95,7 +96,7 @@ class DenseBackbone(Protocol):
     geometry: MapGeometry
     channels: int
 
-    def dense_maps(self, image: np.ndarray) -> FeatureMaps: ...
+    def dense_maps(self, image: np.ndarray, bf16_tail: bool = False) -> FeatureMaps: ...
 
 
 _NUMPY_DTYPE = {torch.float16: np.float16, torch.float32: np.float32, torch.float64: np.float64}
@@ -131,11 +132,35 @@ def image_tensor(image: np.ndarray) -> torch.Tensor:
 
 
 TrunkRun = Callable[[torch.Tensor], tuple[torch.Tensor, ...]]
-_FROZEN: dict[tuple[int, ...], TrunkRun] = {}
+_FROZEN: dict[tuple[tuple[int, ...], bool], TrunkRun] = {}
 _FROZEN_LOCK = threading.Lock()
 
 
-def _frozen_trunk(trunk: LiteTrunk, x: torch.Tensor) -> TrunkRun:
+def _frozen(module: nn.Module, x: torch.Tensor) -> Callable[[torch.Tensor], Any]:
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        frozen: Callable[[torch.Tensor], Any] = torch.jit.freeze(
+            torch.jit.trace(module, x, check_trace=False).eval()
+        )
+        return frozen
+
+
+def _bf16_tail_run(trunk: LiteTrunk, x: torch.Tensor) -> TrunkRun:
+    """The trunk with the blocks after its first tap in bfloat16 (weights and activations;
+    the first tap's map, and both maps handed out, float32)."""
+    front, back = split_at_first_tap(trunk)
+    run_front = _frozen(front, x)
+    h = run_front(x)
+    run_back = _frozen(copy.deepcopy(back).to(torch.bfloat16), h.bfloat16())
+
+    def run(x: torch.Tensor) -> tuple[torch.Tensor, ...]:
+        h = run_front(x)
+        return h, run_back(h.bfloat16()).float()
+
+    return run
+
+
+def _frozen_trunk(trunk: LiteTrunk, x: torch.Tensor, bf16_tail: bool = False) -> TrunkRun:
     """The ImageNet trunk with ``trunk``'s taps, traced and frozen by TorchScript once per
     process (every LiteBackbone loads the same package weights) and shared by all trackers.
 
@@ -146,16 +171,18 @@ def _frozen_trunk(trunk: LiteTrunk, x: torch.Tensor) -> TrunkRun:
     would compile once per region shape at run time; torch is pinned, and a failed trace
     falls back to the eager trunk.
     """
+    bf16_tail = bf16_tail and len(trunk.taps) == 2
+    key = (trunk.taps, bf16_tail)
     with _FROZEN_LOCK:
-        run = _FROZEN.get(trunk.taps)
-        if run is None:
-            try:
-                with warnings.catch_warnings():
-                    warnings.simplefilter("ignore")
-                    run = torch.jit.freeze(torch.jit.trace(trunk, x, check_trace=False).eval())
-            except (RuntimeError, torch.jit.Error):  # pragma: no cover - torch-version guard
-                run = trunk  # kept too: a failed trace is not retried on every frame
-            _FROZEN[trunk.taps] = run
+        found = _FROZEN.get(key)
+        if found is not None:
+            return found
+        run: TrunkRun
+        try:
+            run = _bf16_tail_run(trunk, x) if bf16_tail else _frozen(trunk, x)
+        except (RuntimeError, torch.jit.Error):  # pragma: no cover - torch-version guard
+            run = trunk  # kept too: a failed trace is not retried on every frame
+        _FROZEN[key] = run
     return run
 
 
@@ -180,9 +207,11 @@ class LiteBackbone(nn.Module):
         self.offsets = tuple(0.0 for _ in self.trunk.taps)
 
     @torch.no_grad()
-    def dense_maps(self, image: np.ndarray) -> FeatureMaps:
+    def dense_maps(self, image: np.ndarray, bf16_tail: bool = False) -> FeatureMaps:
+        """``bf16_tail``: the blocks after the first tap in bfloat16 (TrackerParams.
+        trunk_bfloat16; a one-tap trunk has none)."""
         x = normalise(image_tensor(image))
-        maps = _frozen_trunk(self.trunk, x)(x)
+        maps = _frozen_trunk(self.trunk, x, bf16_tail)(x)
         return FeatureMaps(
             tuple(m.mul_(s) for m, s in zip(maps, self.scales, strict=True)),
             self.trunk.strides,

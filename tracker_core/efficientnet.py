@@ -139,6 +139,32 @@ class LiteTrunk(nn.Module):
         return tuple(out)
 
 
+class TrunkPart(nn.Module):
+    """Consecutive blocks of a LiteTrunk (after its stem, for the first part): a trunk split
+    at a tap, so that the part after it can run in another precision."""
+
+    def __init__(self, stem: nn.Module | None, blocks: list[nn.Module]) -> None:
+        super().__init__()
+        self.stem = stem
+        self.blocks = nn.ModuleList(blocks)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        h = x if self.stem is None else F.relu6(self.stem(x), inplace=True)
+        for block in self.blocks:
+            h = block(h)
+        return h
+
+
+def split_at_first_tap(trunk: LiteTrunk) -> tuple[TrunkPart, TrunkPart]:
+    """(stem .. the first tap's block, the blocks after it up to the last tap): the two
+    maps of a two-tap trunk are the first part's output and the second's."""
+    if len(trunk.taps) != 2:
+        raise ValueError(f"a split needs two taps, not {trunk.taps}")
+    first, last = trunk.taps
+    blocks = list(trunk.blocks)
+    return TrunkPart(trunk.stem, blocks[: first + 1]), TrunkPart(None, blocks[first + 1 : last + 1])
+
+
 def _stride_after(specs: tuple[BlockSpec, ...], last: int) -> int:
     stride = 2  # the stem
     for s in specs[: last + 1]:

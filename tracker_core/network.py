@@ -137,8 +137,9 @@ class Backbone(nn.Module):
         return F.relu(F.conv2d(x, self.conv3.weight, self.conv3.bias, dilation=2))
 
     @torch.no_grad()
-    def dense_maps(self, image: np.ndarray) -> FeatureMaps:
-        """An HxWx3 uint8 search region -> its conv3 map (tracker_core.backbones)."""
+    def dense_maps(self, image: np.ndarray, bf16_tail: bool = False) -> FeatureMaps:
+        """An HxWx3 uint8 search region -> its conv3 map (tracker_core.backbones; one map:
+        no tail to run in bfloat16)."""
         return FeatureMaps((self.dense(to_input(image)),), (DENSE_STRIDE,), (CELL_OFFSET,))
 
 

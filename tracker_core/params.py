@@ -21,6 +21,8 @@ from tracker_core.patches import BOX_CELL_STRIDE
 #: TrackerParams.bfloat16's values, and what "auto" means on a CPU with native bfloat16.
 BF16_MODES = ("auto", "off", "mining", "training")
 BF16_AUTO = "training"
+#: TrackerParams.trunk_bfloat16's values ("auto": "tail" where bfloat16 is native).
+TRUNK_BF16_MODES = ("auto", "off", "tail")
 
 
 @dataclass(frozen=True, slots=True)
@@ -234,6 +236,10 @@ class TrackerParams:
     # re-detection, mining) on oneDNN's GEMM instead of MKL's (network.linear): ~2x faster
     # on this AMD machine from 8 rows up, the sums different in the last bits.
     onednn_scoring: bool = True
+    # ours (round 11, speed): "tail": the trunk's blocks after its first tap (Lite0 stages
+    # 4-5, the stride-16 map) in bfloat16, the stride-8 map in float32; "off": all float32;
+    # "auto": "tail" where the CPU multiplies bfloat16 natively (as ``bfloat16``).
+    trunk_bfloat16: str = "off"
     # --- optimiser (3.5.5): SGD, momentum 0.9, weight decay 0.0005, lr 0.001. The first
     # frame uses 0.002 for 60 iterations (ours): a random conv4-fc5 has to learn from scratch
     # there (0.001/30 left the heads near chance, 0.005 was unstable on small targets);
@@ -327,6 +333,8 @@ class TrackerParams:
             raise ValueError("hard_negative_rescore and init_hard_negative_rescore must be >= 1")
         if self.bfloat16 not in BF16_MODES:
             raise ValueError(f"bfloat16 must be one of {', '.join(BF16_MODES)}")
+        if self.trunk_bfloat16 not in TRUNK_BF16_MODES:
+            raise ValueError(f"trunk_bfloat16 must be one of {', '.join(TRUNK_BF16_MODES)}")
 
 
 def bf16_native() -> bool:
@@ -341,12 +349,21 @@ def bf16_native() -> bool:
 
 
 def resolve_bfloat16(params: TrackerParams) -> TrackerParams:
-    """``params`` with ``bfloat16="auto"`` replaced by what this CPU runs (BF16_AUTO where
-    it multiplies bfloat16 natively, "off" elsewhere): what a trace header and an
-    evaluation's settings record."""
-    if params.bfloat16 != "auto":
+    """``params`` with ``bfloat16`` and ``trunk_bfloat16`` "auto" replaced by what this CPU
+    runs (BF16_AUTO and "tail" where it multiplies bfloat16 natively, "off" elsewhere):
+    what a trace header and an evaluation's settings record."""
+    if "auto" not in (params.bfloat16, params.trunk_bfloat16):
         return params
-    return dataclasses.replace(params, bfloat16=BF16_AUTO if bf16_native() else "off")
+    native = bf16_native()
+    return dataclasses.replace(
+        params,
+        bfloat16=(BF16_AUTO if native else "off") if params.bfloat16 == "auto" else params.bfloat16,
+        trunk_bfloat16=(
+            ("tail" if native else "off")
+            if params.trunk_bfloat16 == "auto"
+            else params.trunk_bfloat16
+        ),
+    )
 
 
 def with_overrides(params: TrackerParams, items: list[str] | tuple[str, ...]) -> TrackerParams:

@@ -225,7 +225,7 @@ class TIMRTracker:
             p.region_scale,
         )
         t0 = time.perf_counter()
-        fmaps = backbone.dense_maps(region.render(ff.frame))
+        fmaps = backbone.dense_maps(region.render(ff.frame), p.trunk_bfloat16 == "tail")
         ff.seconds += time.perf_counter() - t0
         ff.regions.append((region, fmaps))
         return region, fmaps

@@ -13,6 +13,7 @@ import torch
 import torch.nn.functional as F
 
 from tracker_core.backbones import (
+    BACKBONES,
     LITE_GEOMETRY,
     FeatureMaps,
     LiteBackbone,
@@ -147,6 +148,20 @@ def test_sample_cells_matches_the_map_on_integer_cells() -> None:
     grid[..., 1] = [[2], [3], [4]]
     out = sample_cells(fmap, grid)
     torch.testing.assert_close(out[0], fmap[0, :, 2:5, 1:4])
+
+
+def test_a_bfloat16_tail_keeps_the_first_map_and_approximates_the_second() -> None:
+    """bf16_tail: the stride-8 map is the float32 trunk's, bit for bit; the stride-16 map
+    (stages 4-5 in bfloat16) is float32 and within a few percent of it."""
+    image = np.random.default_rng(0).integers(0, 256, (208, 240, 3), dtype=np.uint8)
+    backbone = LiteBackbone(BACKBONES["lite0"])
+    exact, tail = backbone.dense_maps(image), backbone.dense_maps(image, bf16_tail=True)
+    assert torch.equal(tail.maps[0], exact.maps[0])
+    assert tail.maps[1].dtype == torch.float32 and tail.maps[1].shape == exact.maps[1].shape
+    rel = float((tail.maps[1] - exact.maps[1]).norm() / exact.maps[1].norm())
+    assert 0.0 < rel < 0.05
+    one = LiteBackbone(BACKBONES["lite0-s3"])  # one tap: no tail, the float32 map
+    assert torch.equal(one.dense_maps(image, bf16_tail=True).maps[0], one.dense_maps(image).maps[0])
 
 
 @pytest.mark.parametrize("dtype", [torch.float32, torch.float64])

@@ -186,11 +186,15 @@ def test_bfloat16_auto_is_training_where_the_cpu_multiplies_it_natively(easy, mo
     import tracker_core.params as params_module
 
     monkeypatch.setattr(params_module, "bf16_native", lambda: native)
-    tracker = create_tracker("mt", None, 0, dataclasses.replace(FAST, bfloat16="auto")).tracker
+    auto = dataclasses.replace(FAST, bfloat16="auto", trunk_bfloat16="auto")
+    tracker = create_tracker("mt", None, 0, auto).tracker
     assert tracker.params.bfloat16 == ("training" if native else "off")  # what ran is recorded
+    assert tracker.params.trunk_bfloat16 == ("tail" if native else "off")
     assert TrackerParams().bfloat16 == "auto"
     with pytest.raises(ValueError, match="bfloat16 must be one of"):
         TrackerParams(bfloat16="half")
+    with pytest.raises(ValueError, match="trunk_bfloat16 must be one of"):
+        TrackerParams(trunk_bfloat16="all")
 
 
 @pytest.mark.parametrize("mode", ["off", "mining", "training"])
