@@ -238,8 +238,11 @@ class TrackerParams:
     onednn_scoring: bool = True
     # ours (round 11, speed): "tail": the trunk's blocks after its first tap (Lite0 stages
     # 4-5, the stride-16 map) in bfloat16, the stride-8 map in float32; "off": all float32;
-    # "auto": "tail" where the CPU multiplies bfloat16 natively (as ``bfloat16``).
-    trunk_bfloat16: str = "off"
+    # "auto": "tail" where the CPU multiplies bfloat16 natively (as ``bfloat16``). The
+    # stride-16 map is ~1.4 % off in relative norm (the whole trunk in bfloat16: 8 %); the
+    # trunk 7.2 -> 6.2 ms a frame, ratio to CSRT 0.71-0.72 -> 0.77-0.81 (same session);
+    # validation 0.665 +- 0.019 against 0.671 +- 0.011 (within the spread).
+    trunk_bfloat16: str = "auto"
     # --- optimiser (3.5.5): SGD, momentum 0.9, weight decay 0.0005, lr 0.001. The first
     # frame uses 0.002 for 60 iterations (ours): a random conv4-fc5 has to learn from scratch
     # there (0.001/30 left the heads near chance, 0.005 was unstable on small targets);
