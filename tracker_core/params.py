@@ -241,7 +241,9 @@ class TrackerParams:
     # "auto": "tail" where the CPU multiplies bfloat16 natively (as ``bfloat16``). The
     # stride-16 map is ~1.4 % off in relative norm (the whole trunk in bfloat16: 8 %); the
     # trunk 7.2 -> 6.2 ms a frame, ratio to CSRT 0.71-0.72 -> 0.77-0.81 (same session);
-    # validation 0.665 +- 0.019 against 0.671 +- 0.011 (within the spread).
+    # validation 0.665 +- 0.019 against 0.671 +- 0.011 (within the spread); data/eval
+    # after the choice MT 0.575 +- 0.012 against 0.586 +- 0.002, ST 0.571 +- 0.021 against
+    # 0.556 +- 0.013 (a change of features, of no sign we can tell).
     trunk_bfloat16: str = "auto"
     # --- optimiser (3.5.5): SGD, momentum 0.9, weight decay 0.0005, lr 0.001. The first
     # frame uses 0.002 for 60 iterations (ours): a random conv4-fc5 has to learn from scratch

@@ -77,7 +77,14 @@ def offline_otb(monkeypatch: pytest.MonkeyPatch) -> None:
 
 def _timr_eval(root: Path, out: Path) -> dict:
     run_evaluation(
-        EvalConfig(roots=(root,), trackers=("timr-mt",), out=out, timr_params=FAST, progress=False)
+        EvalConfig(
+            roots=(root,),
+            trackers=("timr-mt",),
+            out=out,
+            timr_params=FAST,
+            threads=1,  # the toolkit's run beside it has one torch thread (one_torch_thread)
+            progress=False,
+        )
     )
     return json.loads((out / "summary.json").read_text())
 

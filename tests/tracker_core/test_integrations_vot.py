@@ -44,11 +44,15 @@ SEED = 3
 # 1e-5 px scale its output moves ~40x its input, measured on data/train Dog1), still far
 # below the smallest divergence a different track shows (one refinement step, 3 % of the box).
 TRAX_ATOL = 1e-2
+# The trunk in float32: with its stages 4-5 in bfloat16 (trunk_bfloat16, "auto" here) the
+# ~3e-5 px of a float32 box already flip bfloat16 roundings and grow to ~1 px in 8 frames,
+# and the comparison could no longer tell the plumbing's errors from that.
+PARAMS = dataclasses.replace(FAST, trunk_bfloat16="off")
 FAST_ARGS = [
     a
-    for f in dataclasses.fields(FAST)
+    for f in dataclasses.fields(PARAMS)
     if f.name != "mode"
-    for a in ("--set", f"{f.name}={getattr(FAST, f.name)}")
+    for a in ("--set", f"{f.name}={getattr(PARAMS, f.name)}")
 ]
 
 
@@ -141,7 +145,7 @@ def _reference(folder: Path, inits: dict[int, np.ndarray], seed: int = SEED) -> 
     for frame_index in range(N_FRAMES):
         frame = read_image(folder / "color" / f"{frame_index + 1:08d}.jpg")
         if frame_index in inits:
-            tracker = create_tracker("mt", None, seed, FAST).tracker
+            tracker = create_tracker("mt", None, seed, PARAMS).tracker
             boxes.append(tracker.initialize(frame, Box.from_xywh(*inits[frame_index])).box_xywh())
         else:
             boxes.append(tracker.track(frame).box_xywh())
