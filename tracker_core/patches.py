@@ -201,10 +201,10 @@ class SearchRegion:
 
     def inside(self, grid: np.ndarray, tolerance: float = 1e-6) -> np.ndarray:
         """(N,) True where all cells of a ``cell_grid`` lie inside the dense map."""
-        g = grid
         cols, rows = self.cells
-        inside_x = (g[..., 0] >= -tolerance) & (g[..., 0] <= cols - 1 + tolerance)
-        inside_y = (g[..., 1] >= -tolerance) & (g[..., 1] <= rows - 1 + tolerance)
+        x, y = grid[..., 0], grid[..., 1]
+        inside_x = (x >= -tolerance) & (x <= cols - 1 + tolerance)
+        inside_y = (y >= -tolerance) & (y <= rows - 1 + tolerance)
         return np.all(inside_x & inside_y, axis=(1, 2))
 
 

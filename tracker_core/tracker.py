@@ -765,8 +765,7 @@ class TIMRTracker:
         p = self.params
         if not p.recheck_interval or self._reference is None or conf <= p.confidence_threshold:
             return None, None
-        _, ref = self._score(self._features(ff, box), self._reference)
-        reference = float(ref[0])
+        reference = float(self._reference_score(ff, box)[0])
         if reference >= p.recheck_below:
             self._forget_doubt()
             return reference, None
@@ -851,18 +850,22 @@ class TIMRTracker:
         return own, boxes[keep]
 
     def _both_score(
-        self, groups: list[tuple[_FrameFeatures, np.ndarray]]
+        self,
+        groups: list[tuple[_FrameFeatures, np.ndarray]],
+        known: list[torch.Tensor] | None = None,
     ) -> tuple[np.ndarray, np.ndarray, np.ndarray, int]:
         """Score candidates (``groups``: boxes, and the features whose regions cover them)
-        with the reference, and those it accepts at ``recheck_accept`` with the online model
-        too (nothing else can be chosen: half the scoring time; the others' online scores
-        stay NaN); -> (candidates, online, reference, index of the reference's best among
-        those both accept, or -1)."""
+        with the reference (``known``: its scores of the first groups, already taken), and
+        those it accepts at ``recheck_accept`` with the online model too (nothing else can
+        be chosen: half the scoring time; the others' online scores stay NaN); ->
+        (candidates, online, reference, index of the reference's best among those both
+        accept, or -1)."""
         p = self.params
         assert self._reference is not None
+        known = known or []
         live_parts, ref_parts = [], []
-        for ff, group in groups:
-            _, ref = self._score(self._features(ff, group), self._reference)
+        for k, (ff, group) in enumerate(groups):
+            ref = known[k] if k < len(known) else self._reference_score(ff, group)
             able = ref >= p.recheck_accept
             live = torch.full_like(ref, float("nan"))
             if bool(able.any()):
@@ -880,6 +883,11 @@ class TIMRTracker:
             ref.numpy().astype(np.float32),
             best if found else -1,
         )
+
+    def _reference_score(self, ff: _FrameFeatures, boxes: np.ndarray) -> torch.Tensor:
+        """The reference model's confidences of ``boxes`` on ``ff``'s regions."""
+        assert self._reference is not None
+        return self._score(self._features(ff, boxes), self._reference)[1]
 
     def _search_frame(self, ff: _FrameFeatures, around: np.ndarray) -> RecheckTrace:
         """``wide_redetect_every``: a grid of boxes at the target's typical size over the
@@ -927,11 +935,12 @@ class TIMRTracker:
             tile_ff, group = self._own_region(ff, centre, group, margin=0)
             if len(group):
                 groups.append((tile_ff, group))
+        known = [self._reference_score(f, g) for f, g in groups]
         if groups and p.wide_refine_top:
-            groups += self._finer(ff, groups)
+            groups += self._finer(ff, groups, known)
         none = np.zeros(0, np.float32)
         cand, live, ref, best = (
-            self._both_score(groups) if groups else (np.zeros((0, 4)), none, none, -1)
+            self._both_score(groups, known) if groups else (np.zeros((0, 4)), none, none, -1)
         )
         return RecheckTrace(
             candidates=cand,
@@ -942,17 +951,18 @@ class TIMRTracker:
         )
 
     def _finer(
-        self, ff: _FrameFeatures, groups: list[tuple[_FrameFeatures, np.ndarray]]
+        self,
+        ff: _FrameFeatures,
+        groups: list[tuple[_FrameFeatures, np.ndarray]],
+        refs: list[torch.Tensor],
     ) -> list[tuple[_FrameFeatures, np.ndarray]]:
-        """``wide_refine_top``: around each of the grid's boxes the reference scores highest,
-        ``wide_refine_samples`` boxes within a quarter of a side and 10 % of the size (and
-        aspect), in a region of their own each (the grid's own scores are taken again with
-        the rest in ``_both_score``: ~1 ms on a search that runs on every 10th failed
-        frame)."""
+        """``wide_refine_top``: around each of the grid's boxes the reference scores highest
+        (``refs``: its scores, group by group), ``wide_refine_samples`` boxes within a
+        quarter of a side and 10 % of the size (and aspect), in a region of their own each."""
         p = self.params
         w, h = self._frame_size
         boxes = np.vstack([g for _, g in groups])
-        ref = torch.cat([self._score(self._features(f, g), self._reference)[1] for f, g in groups])
+        ref = torch.cat(refs)
         out = []
         for k in ref.argsort(descending=True)[: p.wide_refine_top].tolist():
             centre = boxes[k]
