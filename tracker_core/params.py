@@ -240,7 +240,7 @@ class TrackerParams:
     # 4-5, the stride-16 map) in bfloat16, the stride-8 map in float32; "off": all float32;
     # "auto": "tail" where the CPU multiplies bfloat16 natively (as ``bfloat16``). The
     # stride-16 map is ~1.4 % off in relative norm (the whole trunk in bfloat16: 8 %); the
-    # trunk 7.2 -> 6.2 ms a frame, ratio to CSRT 0.71-0.72 -> 0.77-0.81 (same session);
+    # trunk 7.2 -> 6.2 ms a frame, ratio to CSRT 0.71-0.72 -> 0.75-0.81 (same sessions);
     # validation 0.665 +- 0.019 against 0.671 +- 0.011 (within the spread); data/eval
     # after the choice MT 0.575 +- 0.012 against 0.586 +- 0.002, ST 0.571 +- 0.021 against
     # 0.556 +- 0.013 (a change of features, of no sign we can tell).
