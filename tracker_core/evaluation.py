@@ -75,7 +75,7 @@ from tqdm import tqdm
 import tracker_core
 from tracker_core import datasets, metrics
 from tracker_core.datasets import find_sequences, read_otb_boxes, write_otb_boxes
-from tracker_core.params import TrackerParams, resolve_bfloat16
+from tracker_core.params import TrackerParams, resolve_precision
 from tracker_core.peers import SingleObjectTracker, make_peer, peer_spec
 
 logger = logging.getLogger(__name__)
@@ -192,7 +192,7 @@ class WorkUnit:
             params = self.timr_params or TrackerParams(
                 mode="st" if self.tracker == "timr-st" else "mt"
             )
-            s["timr_params"] = dataclasses.asdict(resolve_bfloat16(params))
+            s["timr_params"] = dataclasses.asdict(resolve_precision(params))
         if self.tracker == "nano":
             s["nano_dir"] = self.nano_dir
         if self.protocol == "vot":

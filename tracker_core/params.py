@@ -353,22 +353,19 @@ def bf16_native() -> bool:
         return False
 
 
-def resolve_bfloat16(params: TrackerParams) -> TrackerParams:
+def resolve_precision(params: TrackerParams) -> TrackerParams:
     """``params`` with ``bfloat16`` and ``trunk_bfloat16`` "auto" replaced by what this CPU
     runs (BF16_AUTO and "tail" where it multiplies bfloat16 natively, "off" elsewhere):
     what a trace header and an evaluation's settings record."""
     if "auto" not in (params.bfloat16, params.trunk_bfloat16):
         return params
     native = bf16_native()
-    return dataclasses.replace(
-        params,
-        bfloat16=(BF16_AUTO if native else "off") if params.bfloat16 == "auto" else params.bfloat16,
-        trunk_bfloat16=(
-            ("tail" if native else "off")
-            if params.trunk_bfloat16 == "auto"
-            else params.trunk_bfloat16
-        ),
-    )
+    bfloat16, trunk = params.bfloat16, params.trunk_bfloat16
+    if bfloat16 == "auto":
+        bfloat16 = BF16_AUTO if native else "off"
+    if trunk == "auto":
+        trunk = "tail" if native else "off"
+    return dataclasses.replace(params, bfloat16=bfloat16, trunk_bfloat16=trunk)
 
 
 def with_overrides(params: TrackerParams, items: list[str] | tuple[str, ...]) -> TrackerParams:

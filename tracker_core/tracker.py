@@ -56,7 +56,7 @@ from tracker_core.backbones import FeatureMaps
 from tracker_core.boxes import Box, clip_cxcywh, iou_cxcywh
 from tracker_core.memory import FrameSamples, Memories, SampleSet, collect, sample_counts
 from tracker_core.network import TIMRNet
-from tracker_core.params import TrackerParams, resolve_bfloat16
+from tracker_core.params import TrackerParams, resolve_precision
 from tracker_core.patches import SearchRegion, as_rgb, padded_size, region_around
 from tracker_core.trace import (
     FrameTrace,
@@ -125,7 +125,7 @@ class TIMRTracker:
             raise ValueError(
                 f"params mode {self.params.mode!r} != network mode {net.config.mode!r}"
             )
-        self.params = resolve_bfloat16(self.params)  # "auto": what this CPU runs
+        self.params = resolve_precision(self.params)  # "auto": what this CPU runs
         self.net = net
         # what online updates train: ``net`` itself, or (update_lag > 0) a copy trained on the
         # update thread whose weights are copied into ``net`` when they take over
@@ -819,7 +819,9 @@ class TIMRTracker:
         if not len(cand):  # (a lopsided span at the frame's edge): nothing to score
             none = np.zeros(0, np.float32)
             return RecheckTrace(cand, none, none, -1, p.recheck_trans), -1
-        cand, live, ref, best = self._both_score([(wide, cand)])
+        cand, live, ref, best = self._both_score(
+            [(wide, cand)], [self._reference_score(wide, cand)]
+        )
         overlap = float(iou_cxcywh(cand[best : best + 1], box[None])[0]) if best >= 0 else 0.0
         here = overlap >= p.recheck_overlap
         trace = RecheckTrace(
@@ -850,30 +852,23 @@ class TIMRTracker:
         return own, boxes[keep]
 
     def _both_score(
-        self,
-        groups: list[tuple[_FrameFeatures, np.ndarray]],
-        known: list[torch.Tensor] | None = None,
+        self, groups: list[tuple[_FrameFeatures, np.ndarray]], refs: list[torch.Tensor]
     ) -> tuple[np.ndarray, np.ndarray, np.ndarray, int]:
-        """Score candidates (``groups``: boxes, and the features whose regions cover them)
-        with the reference (``known``: its scores of the first groups, already taken), and
-        those it accepts at ``recheck_accept`` with the online model too (nothing else can
-        be chosen: half the scoring time; the others' online scores stay NaN); ->
-        (candidates, online, reference, index of the reference's best among those both
-        accept, or -1)."""
+        """Score candidates (``groups``: boxes, and the features whose regions cover them;
+        ``refs``: the reference's scores of each group) with the online model where the
+        reference accepts them at ``recheck_accept`` (nothing else can be chosen: half the
+        scoring time; the others' online scores stay NaN); -> (candidates, online,
+        reference, index of the reference's best among those both accept, or -1)."""
         p = self.params
-        assert self._reference is not None
-        known = known or []
-        live_parts, ref_parts = [], []
-        for k, (ff, group) in enumerate(groups):
-            ref = known[k] if k < len(known) else self._reference_score(ff, group)
+        live_parts = []
+        for (ff, group), ref in zip(groups, refs, strict=True):
             able = ref >= p.recheck_accept
             live = torch.full_like(ref, float("nan"))
             if bool(able.any()):
                 live[able] = self._score(self._features(ff, group[able.numpy()]))[1]
             live_parts.append(live)
-            ref_parts.append(ref)
         cand = np.vstack([group for _, group in groups])
-        live, ref = torch.cat(live_parts), torch.cat(ref_parts)
+        live, ref = torch.cat(live_parts), torch.cat(refs)
         ranked = torch.where(live > p.confidence_threshold, ref, torch.full_like(ref, -1.0))
         best = int(ranked.argmax())
         found = float(ranked[best]) >= p.recheck_accept
@@ -935,12 +930,14 @@ class TIMRTracker:
             tile_ff, group = self._own_region(ff, centre, group, margin=0)
             if len(group):
                 groups.append((tile_ff, group))
-        known = [self._reference_score(f, g) for f, g in groups]
+        refs = [self._reference_score(f, g) for f, g in groups]
         if groups and p.wide_refine_top:
-            groups += self._finer(ff, groups, known)
+            finer = self._finer(ff, groups, refs)
+            groups += finer
+            refs += [self._reference_score(f, g) for f, g in finer]
         none = np.zeros(0, np.float32)
         cand, live, ref, best = (
-            self._both_score(groups, known) if groups else (np.zeros((0, 4)), none, none, -1)
+            self._both_score(groups, refs) if groups else (np.zeros((0, 4)), none, none, -1)
         )
         return RecheckTrace(
             candidates=cand,
