@@ -43,6 +43,7 @@ from tracker_core.patches import CELL_OFFSET, DENSE_STRIDE, VGG_M_GEOMETRY
 
 CHECKPOINT_FORMAT = "timr-checkpoint"
 CHECKPOINT_VERSION = 1
+TRUNK_KEY = "backbone.trunk."  # state-dict prefix of a Lite trunk's (fine-tuned) blocks
 FEATURE_SHAPE = (512, 3, 3)  # VGG-M's conv3 cells; other backbones: (channels, 3, 3)
 
 
@@ -50,6 +51,8 @@ FEATURE_SHAPE = (512, 3, 3)  # VGG-M's conv3 cells; other backbones: (channels, 
 class ModelConfig:
     mode: Mode = "mt"
     backbone: str = "vggm"  # tracker_core.backbones.BACKBONES; older checkpoints: VGG-M
+    # the trunk's last blocks fine-tuned offline (their weights in the checkpoint; lite0)
+    tuned_blocks: int = 0
     n_domains: int = 1
     fc_dim: int = 512
     dropout: float = 0.5  # MDNet's dropout before fc5 and the heads
@@ -65,6 +68,8 @@ class ModelConfig:
 
     def __post_init__(self) -> None:
         check_backbone(self.backbone)
+        if self.tuned_blocks and self.backbone != "lite0":
+            raise ValueError(f"only the lite0 trunk can be fine-tuned, not {self.backbone!r}")
 
 
 def local_response_norm(
@@ -146,7 +151,7 @@ class Backbone(nn.Module):
 def make_backbone(config: ModelConfig) -> Backbone | LiteBackbone:
     if config.backbone == "vggm":
         return Backbone(config)
-    return LiteBackbone(BACKBONES[config.backbone])
+    return LiteBackbone(BACKBONES[config.backbone], config.tuned_blocks)
 
 
 @functools.cache
@@ -313,11 +318,16 @@ class Checkpoint:
 def save_checkpoint(
     path: Path | str, net: TIMRNet, meta: dict[str, Any] | None = None, half: bool = False
 ) -> Path:
-    """Weights + model config + free-form metadata (training command, seed, code version)."""
+    """Weights + model config + free-form metadata (training command, seed, code version).
+
+    ``half``: fp16 weights, but for fine-tuned trunk blocks, which stay float32 (fp16
+    would round ImageNet's weights as well as the fine-tuning's small changes to them)."""
     from tracker_core import __version__
 
     state = {
-        k: (v.half() if half and v.is_floating_point() else v).clone()
+        k: (
+            v.half() if half and v.is_floating_point() and not k.startswith(TRUNK_KEY) else v
+        ).clone()
         for k, v in net.state_dict().items()
     }
     payload = {

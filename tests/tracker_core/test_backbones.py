@@ -238,3 +238,54 @@ def test_random_weight_names_pick_their_trunk() -> None:
     assert ckpt.config.backbone == "vggm" and ckpt.meta["kind"] == "random-backbone"
     with pytest.raises(ValueError, match="disagree"):
         load_network("random-vggm", "mt", "lite0")
+
+
+def test_fine_tuned_blocks_go_in_the_state_and_get_their_own_trace() -> None:
+    """tuned_blocks: only the trunk's last blocks are stored; a trunk with other weights in
+    them is traced apart (the package weights' trace is never reused for it), and weights
+    loaded after a first frame are the ones the next frame runs on."""
+    image = np.random.default_rng(1).integers(0, 256, (224, 224, 3), dtype=np.uint8)
+    base = LiteBackbone(BACKBONES["lite0"]).dense_maps(image)
+    tuned = LiteBackbone(BACKBONES["lite0"], tuned_blocks=3)
+    assert {k.split(".")[2] for k in tuned.state_dict()} == {"8", "9", "10"}  # stage 5
+    same = tuned.dense_maps(image)  # ImageNet weights in the tuned blocks: the same maps
+    assert torch.equal(same.maps[1], base.maps[1])
+    state = {
+        k: v * 1.05 if k.endswith("project.weight") else v for k, v in tuned.state_dict().items()
+    }
+    tuned.load_state_dict(state)
+    got = tuned.dense_maps(image)
+    assert torch.equal(got.maps[0], base.maps[0])  # before the tail: untouched
+    assert not torch.allclose(got.maps[1], base.maps[1], rtol=1e-3, atol=1e-3)
+    # the eager tail (what training runs on cached inputs) is the traced trunk's map
+    first, tail_input = tuned.tail_inputs(image)
+    eager = tuned.run_tail(first, tail_input)
+    assert eager.strides == got.strides
+    torch.testing.assert_close(eager.maps[0], got.maps[0])
+    torch.testing.assert_close(eager.maps[1], got.maps[1])
+    # a fresh ImageNet trunk still gets the package weights' maps
+    assert torch.equal(LiteBackbone(BACKBONES["lite0"], 3).dense_maps(image).maps[1], base.maps[1])
+    tail = tuned.dense_maps(image, bf16_tail=True)  # the bfloat16 tail of the tuned weights
+    rel = float((tail.maps[1] - got.maps[1]).norm() / got.maps[1].norm())
+    assert 0.0 < rel < 0.05
+
+
+def test_a_trainable_tail_has_gradients_under_its_state_names() -> None:
+    tuned = LiteBackbone(BACKBONES["lite0"], tuned_blocks=1)
+    names = list(tuned.state_dict())
+    params = tuned.make_tail_trainable()
+    assert len(params) == 6 and list(tuned.state_dict()) == names  # expand/dw/project w, b
+    image = np.random.default_rng(2).integers(0, 256, (112, 112, 3), dtype=np.uint8)
+    first, tail_input = tuned.tail_inputs(image)
+    maps = tuned.run_tail(first, tail_input)
+    maps.maps[1].sum().backward()
+    assert all(p.grad is not None and p.grad.abs().sum() > 0 for p in params)
+
+
+def test_tuned_blocks_are_checked() -> None:
+    with pytest.raises(ValueError, match="0..6"):
+        LiteBackbone(BACKBONES["lite0"], tuned_blocks=7)
+    with pytest.raises(ValueError, match="0..0"):
+        LiteBackbone(BACKBONES["lite0-s3"], tuned_blocks=1)
+    with pytest.raises(ValueError, match="only the lite0 trunk"):
+        ModelConfig(backbone="vggm", tuned_blocks=1)

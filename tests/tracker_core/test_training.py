@@ -13,12 +13,16 @@ import torch
 
 from app.cli import main
 from tests.clips import FAST, easy_clip
+from tracker_core.backbones import BACKBONES, LiteBackbone
+from tracker_core.boxes import Box
 from tracker_core.datasets import write_otb_boxes
 from tracker_core.models import random_checkpoint
-from tracker_core.network import Backbone, ModelConfig, TIMRNet, load_checkpoint
+from tracker_core.network import Backbone, ModelConfig, TIMRNet, build_network, load_checkpoint
+from tracker_core.runner import track_sequence
+from tracker_core.tracker import TIMRTracker
 from tracker_core.training import TrainConfig, train
 from tracker_core.training import loop as training_loop
-from tracker_core.training.domains import build_domain, draw_batch, pick_frames
+from tracker_core.training.domains import build_domain, draw_batch, draw_samples, pick_frames
 from tracker_core.training.loop import activation_rms, export_network, state_path
 from tracker_core.training.matconvnet import VGG_M_SHAPES, load_vgg_m, read_vgg_m_convs
 
@@ -117,7 +121,7 @@ def test_draw_batch_st(domain):
 
 def test_export_restores_activation_scale(domain):
     rng = np.random.default_rng(0)
-    probe = draw_batch(domain, rng, "mt", 2, 16, 16).confidence_features
+    probe = [draw_samples(domain, rng, "mt", 2, 16, 16)]
     net = TIMRNet(ModelConfig())
     net.load_state_dict(random_checkpoint().state_dict)
     ref = activation_rms(net, probe)
@@ -217,6 +221,64 @@ def test_interrupted_training_resumes_to_the_same_weights(root, tmp_path, monkey
     resumed = load_checkpoint(_train(config, [root], out)).state_dict
     for key, value in whole.items():
         torch.testing.assert_close(resumed[key], value, rtol=0, atol=0, msg=key)
+
+
+def test_fine_tuning_the_trunk_tail_ships_its_blocks_and_resumes(root, tmp_path, monkeypatch):
+    """--tune-blocks: the last trunk blocks train (from ImageNet's weights), go in the
+    checkpoint in float32, track, and an interrupted run resumes to the same weights."""
+    config = _tiny_config(
+        backbone="lite0",
+        tune_blocks=1,
+        trunk_lr_multiplier=1.0,
+        lr=0.01,
+        visits=4,
+        validate_every=2,
+    )
+    whole = _train(config, [root], tmp_path / "whole.pt", keep="last")
+    ckpt = load_checkpoint(whole)
+    assert ckpt.config.tuned_blocks == 1
+    raw = torch.load(whole, weights_only=True)["state_dict"]
+    trunk = {k: v for k, v in raw.items() if k.startswith("backbone.")}
+    assert {k.split(".")[3] for k in trunk} == {"10"}  # only the last block
+    assert {v.dtype for v in trunk.values()} == {torch.float32}
+    imagenet = LiteBackbone(BACKBONES["lite0"], tuned_blocks=1).state_dict()
+    changed = [
+        k for k, v in imagenet.items() if not torch.equal(ckpt.state_dict[f"backbone.{k}"], v)
+    ]
+    assert changed  # it trained
+    net = build_network(ckpt)
+    tracker = TIMRTracker(net, FAST, seed=0)
+    seq = easy_clip(4, seed=10).to_sequence("A")
+    frames = list(track_sequence(tracker, seq, Box.from_xywh(*seq.groundtruth[0]), 0, 4))
+    assert len(frames) == 4
+
+    real = training_loop.train_visit
+    calls = {"n": 0}
+
+    def dying(*args, **kwargs):
+        calls["n"] += 1
+        if calls["n"] == 3:  # after the validation (and state save) at visit 2
+            raise KeyboardInterrupt
+        return real(*args, **kwargs)
+
+    monkeypatch.setattr(training_loop, "train_visit", dying)
+    out = tmp_path / "cut.pt"
+    with pytest.raises(KeyboardInterrupt):
+        _train(config, [root], out, keep="last")
+    monkeypatch.setattr(training_loop, "train_visit", real)
+    resumed = load_checkpoint(_train(config, [root], out, keep="last")).state_dict
+    for key, value in ckpt.state_dict.items():
+        torch.testing.assert_close(resumed[key], value, rtol=0, atol=0, msg=key)
+
+
+def test_a_tuned_checkpoint_as_the_source_needs_its_blocks(root, tmp_path):
+    tuned = _train(
+        _tiny_config(backbone="lite0", tune_blocks=1, visits=2, validate_every=2),
+        [root],
+        tmp_path / "t.pt",
+    )
+    with pytest.raises(ValueError, match="would drop"):
+        _train(_tiny_config(backbone=str(tuned), visits=2), [root], tmp_path / "u.pt")
 
 
 def test_resume_with_another_config_is_refused_but_a_longer_schedule_continues(root, tmp_path):

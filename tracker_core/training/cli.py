@@ -40,6 +40,19 @@ def add_parser(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None
     )
     tr.add_argument("--region-scale", type=float, default=d.region_scale)
     tr.add_argument(
+        "--tune-blocks",
+        type=int,
+        default=d.tune_blocks,
+        help="fine-tune the trunk's last N blocks too (lite0: up to 6, the blocks after its "
+        "stride-8 tap; 3 = stage 5); their weights go in the checkpoint",
+    )
+    tr.add_argument(
+        "--trunk-lr-multiplier",
+        type=float,
+        default=d.trunk_lr_multiplier,
+        help="the tuned blocks' learning rate, as a multiple of --lr",
+    )
+    tr.add_argument(
         "--set",
         action="append",
         default=[],
@@ -89,6 +102,8 @@ def cmd_train(args: argparse.Namespace) -> int:
             optimiser=args.optimiser,
             lr=args.lr,
             region_scale=args.region_scale,
+            tune_blocks=args.tune_blocks,
+            trunk_lr_multiplier=args.trunk_lr_multiplier,
         )
         tracker_params = with_overrides(
             TrackerParams(mode=args.mode, region_scale=args.region_scale), args.set

@@ -22,6 +22,10 @@ class TrainConfig:
     # ImageNet trunk by name ("lite0", "lite0-s3": tracker_core.backbones; conv4-fc5 random).
     backbone: str = "random"
     region_scale: float = 1.0  # as TrackerParams.region_scale: the cached maps' scale
+    # the trunk's last blocks that train too (lite0: 0..6, the blocks after the stride-8
+    # tap; 3 = stage 5), at lr x trunk_lr_multiplier; their weights go in the checkpoint
+    tune_blocks: int = 0
+    trunk_lr_multiplier: float = 0.1
     # --- data (sequences come from the data roots; validation ones are held out)
     frames_per_domain: int = 60  # evenly spaced annotated frames cached per sequence
     synthetic_domains: int = 6  # synthetic sequences with textures cut from training frames
@@ -52,5 +56,7 @@ class TrainConfig:
             raise ValueError(f"domains must be 'md' or 'sd', got {self.domains!r}")
         if self.optimiser not in ("sgd", "adam"):
             raise ValueError(f"optimiser must be 'sgd' or 'adam', got {self.optimiser!r}")
+        if self.tune_blocks < 0 or self.trunk_lr_multiplier < 0:
+            raise ValueError("tune_blocks and trunk_lr_multiplier must be >= 0")
         if min(self.visits, self.validate_every, self.frames_per_domain, self.frames_per_visit) < 1:
             raise ValueError("visits, validate_every, frames_per_domain, frames_per_visit: >= 1")

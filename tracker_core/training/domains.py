@@ -9,6 +9,7 @@ random boxes every visit at the cost of a few milliseconds, no crops.
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
@@ -16,7 +17,7 @@ import torch
 
 from tracker_core import sampling
 from tracker_core.actions import Mode
-from tracker_core.backbones import DenseBackbone, FeatureMaps
+from tracker_core.backbones import DenseBackbone, FeatureMaps, LiteBackbone
 from tracker_core.boxes import MIN_SIZE, clip_cxcywh, xywh_to_cxcywh
 from tracker_core.datasets import Sequence
 from tracker_core.patches import BOX_CELL_STRIDE, SearchRegion, as_rgb, region_around
@@ -30,7 +31,13 @@ class FrameMap:
     index: int
     box: np.ndarray  # (4,) cxcywh ground truth
     region: SearchRegion
-    fmaps: FeatureMaps  # fp16
+    fmaps: FeatureMaps  # fp16; with a fine-tuned tail only the maps before it
+    tail_input: torch.Tensor | None = None  # fp16 (1, C, rows, cols): the tail's input
+
+    @property
+    def nbytes(self) -> int:
+        tail = 0 if self.tail_input is None else self.tail_input.numel() * 2
+        return self.fmaps.nbytes + tail
 
 
 @dataclass(frozen=True, slots=True)
@@ -40,7 +47,28 @@ class Domain:
 
     @property
     def nbytes(self) -> int:
-        return sum(f.fmaps.nbytes for f in self.frames)
+        return sum(f.nbytes for f in self.frames)
+
+
+#: A frame's full feature maps, from its cache entry (with a fine-tuned tail: through it).
+MapsOf = Callable[[FrameMap], FeatureMaps]
+
+
+def cached_maps(fm: FrameMap) -> FeatureMaps:
+    """The cached maps as they are (a frozen trunk)."""
+    return fm.fmaps.float()
+
+
+def maps_through(backbone: LiteBackbone) -> MapsOf:
+    """The maps of a frame cached for ``backbone``'s fine-tuned tail, through its current
+    weights (autograd follows them when they are parameters)."""
+
+    def maps(fm: FrameMap) -> FeatureMaps:
+        if fm.tail_input is None:
+            raise ValueError("this cache holds no tail inputs (built without --tune-blocks)")
+        return backbone.run_tail(fm.fmaps.float(), fm.tail_input.float())
+
+    return maps
 
 
 @dataclass(frozen=True, slots=True)
@@ -51,6 +79,47 @@ class Batch:
     transform_labels: torch.Tensor  # (N, groups) int64
     confidence_features: torch.Tensor  # (P + Q, 512, 3, 3)
     confidence_labels: torch.Tensor  # (P + Q,) 1 = target
+
+
+@dataclass(frozen=True, slots=True)
+class Draw:
+    """The sample boxes of one visit, per frame; ``read`` turns them into a Batch (once for
+    a frozen trunk; before each step for a fine-tuned tail, whose weights the first step
+    changes)."""
+
+    frames: tuple[FrameMap, ...]
+    transform_boxes: tuple[np.ndarray, ...]
+    transform_labels: torch.Tensor
+    positive_boxes: tuple[np.ndarray, ...]
+    negative_boxes: tuple[np.ndarray, ...]
+    cell_stride: float
+
+    def read(self, maps_of: MapsOf = cached_maps) -> Batch:
+        t_feats, pos, neg = [], [], []
+        for fm, t, p, q in zip(
+            self.frames,
+            self.transform_boxes,
+            self.positive_boxes,
+            self.negative_boxes,
+            strict=True,
+        ):
+            grid = fm.region.cell_grid(np.vstack([t, p, q]), self.cell_stride)
+            feats = maps_of(fm).sample(grid)
+            t_feats.append(feats[: len(t)])
+            pos.append(feats[len(t) : len(t) + len(p)])
+            neg.append(feats[len(t) + len(p) :])
+        positives, negatives = torch.cat(pos), torch.cat(neg)
+        return Batch(
+            transform_features=torch.cat(t_feats),
+            transform_labels=self.transform_labels,
+            confidence_features=torch.cat([positives, negatives]),
+            confidence_labels=torch.cat(
+                [
+                    torch.ones(len(positives), dtype=torch.int64),
+                    torch.zeros(len(negatives), dtype=torch.int64),
+                ]
+            ),
+        )
 
 
 def usable_frames(seq: Sequence) -> np.ndarray:
@@ -78,15 +147,23 @@ def build_domain(
     cell_stride: float = BOX_CELL_STRIDE,
     region_scale: float = 1.0,
 ) -> Domain:
+    """``backbone`` with fine-tuned blocks (LiteBackbone.tuned_blocks): the maps before
+    them and their input are cached instead of the full maps."""
     frames = []
     w, h = seq.width, seq.height
+    tuned = isinstance(backbone, LiteBackbone) and backbone.tuned_blocks > 0
     for i in pick_frames(seq, n_frames):
         box = clip_cxcywh(xywh_to_cxcywh(seq.groundtruth[i][None]), w, h)[0]
         region = region_around(
             box, None, margin_cells, MAX_REGION_PX, cell_stride, backbone.geometry, region_scale
         )
-        fmaps = backbone.dense_maps(region.render(as_rgb(seq.frame(int(i)))))
-        frames.append(FrameMap(int(i), box, region, fmaps.half()))
+        image = region.render(as_rgb(seq.frame(int(i))))
+        if tuned:
+            assert isinstance(backbone, LiteBackbone)
+            first, tail_input = backbone.tail_inputs(image)
+            frames.append(FrameMap(int(i), box, region, first.half(), tail_input.half()))
+        else:
+            frames.append(FrameMap(int(i), box, region, backbone.dense_maps(image).half()))
     if not frames:
         raise ValueError(f"{seq.name}: no frame with a usable ground-truth box")
     return Domain(seq.name, tuple(frames))
@@ -124,8 +201,44 @@ def _covered(fm: FrameMap, boxes: np.ndarray, cell_stride: float) -> np.ndarray:
     return fm.region.covers(boxes, tolerance=0.5, cell_stride=cell_stride)
 
 
-def _read(fm: FrameMap, boxes: np.ndarray, cell_stride: float) -> torch.Tensor:
-    return fm.fmaps.float().sample(fm.region.cell_grid(boxes, cell_stride))
+def draw_samples(
+    domain: Domain,
+    rng: np.random.Generator,
+    mode: Mode,
+    n_frames: int,
+    n_pos: int,
+    n_neg: int,
+    cell_stride: float = BOX_CELL_STRIDE,
+) -> Draw:
+    """One visit's sample boxes from ``n_frames`` random cached frames of ``domain``.
+
+    Each frame gives one balanced set of 27 composite transformations (MT; 27 samples
+    spread over the 11 actions in ST) and its share of MDNet positives (IoU >= 0.7) and
+    negatives (IoU <= 0.3); samples whose cells leave the cached map are dropped.
+    """
+    picks = rng.choice(len(domain.frames), n_frames, replace=len(domain.frames) < n_frames)
+    frames, t_boxes, t_labels, pos, neg = [], [], [], [], []
+    for k, j in enumerate(picks):
+        fm = domain.frames[int(j)]
+        samples, labels = sampling.transform_batch(rng, fm.box, 27, mode)
+        keep = _covered(fm, samples, cell_stride)
+        want_p = n_pos // n_frames + (k < n_pos % n_frames)
+        want_n = n_neg // n_frames + (k < n_neg % n_frames)
+        p = sampling.positive_samples(rng, fm.box, want_p)
+        q = sampling.negative_samples(rng, fm.box, 3 * want_n, 0.3)
+        frames.append(fm)
+        t_boxes.append(samples[keep])
+        t_labels.append(torch.from_numpy(labels[keep]))
+        pos.append(p)
+        neg.append(q[_covered(fm, q, cell_stride)][:want_n])
+    return Draw(
+        tuple(frames),
+        tuple(t_boxes),
+        torch.cat(t_labels).long(),
+        tuple(pos),
+        tuple(neg),
+        cell_stride,
+    )
 
 
 def draw_batch(
@@ -137,38 +250,5 @@ def draw_batch(
     n_neg: int,
     cell_stride: float = BOX_CELL_STRIDE,
 ) -> Batch:
-    """One visit's samples from ``n_frames`` random cached frames of ``domain``.
-
-    Each frame gives one balanced set of 27 composite transformations (MT; 27 samples
-    spread over the 11 actions in ST) and its share of MDNet positives (IoU >= 0.7) and
-    negatives (IoU <= 0.3); samples whose cells leave the cached map are dropped.
-    """
-    picks = rng.choice(len(domain.frames), n_frames, replace=len(domain.frames) < n_frames)
-    t_feats, t_labels, pos, neg = [], [], [], []
-    for k, j in enumerate(picks):
-        fm = domain.frames[int(j)]
-        samples, labels = sampling.transform_batch(rng, fm.box, 27, mode)
-        keep = _covered(fm, samples, cell_stride)
-        want_p = n_pos // n_frames + (k < n_pos % n_frames)
-        want_n = n_neg // n_frames + (k < n_neg % n_frames)
-        p = sampling.positive_samples(rng, fm.box, want_p)
-        q = sampling.negative_samples(rng, fm.box, 3 * want_n, 0.3)
-        q = q[_covered(fm, q, cell_stride)][:want_n]
-        feats = _read(fm, np.vstack([samples[keep], p, q]), cell_stride)
-        n_t, n_p = int(keep.sum()), len(p)
-        t_feats.append(feats[:n_t])
-        t_labels.append(torch.from_numpy(labels[keep]))
-        pos.append(feats[n_t : n_t + n_p])
-        neg.append(feats[n_t + n_p :])
-    positives, negatives = torch.cat(pos), torch.cat(neg)
-    return Batch(
-        transform_features=torch.cat(t_feats),
-        transform_labels=torch.cat(t_labels).long(),
-        confidence_features=torch.cat([positives, negatives]),
-        confidence_labels=torch.cat(
-            [
-                torch.ones(len(positives), dtype=torch.int64),
-                torch.zeros(len(negatives), dtype=torch.int64),
-            ]
-        ),
-    )
+    """``draw_samples`` read from the cached maps (a frozen trunk)."""
+    return draw_samples(domain, rng, mode, n_frames, n_pos, n_neg, cell_stride).read()

@@ -28,11 +28,13 @@ config continues from it (domain caches are rebuilt deterministically from the s
 from __future__ import annotations
 
 import dataclasses
+import functools
 import hashlib
 import json
 import logging
 import os
 import time
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Literal
@@ -42,7 +44,7 @@ import torch
 import torch.nn.functional as F
 
 from tracker_core import __version__
-from tracker_core.backbones import BACKBONES
+from tracker_core.backbones import BACKBONES, LiteBackbone
 from tracker_core.boxes import Box
 from tracker_core.datasets import Sequence, find_sequences
 from tracker_core.metrics import score_sequence
@@ -64,8 +66,12 @@ from tracker_core.training.config import TrainConfig
 from tracker_core.training.domains import (
     Batch,
     Domain,
+    Draw,
+    MapsOf,
     build_domain,
-    draw_batch,
+    cached_maps,
+    draw_samples,
+    maps_through,
     synthetic_sequences,
     texture_crops,
 )
@@ -123,6 +129,8 @@ def _cache_key(config: TrainConfig, split: Split, roots: list[Path]) -> str:
         "region_scale": config.region_scale,
         "synthetic": (config.synthetic_domains, config.synthetic_frames, config.seed),
     }
+    if config.tune_blocks:  # the tail's input is cached instead of its output
+        key["tune_blocks"] = config.tune_blocks
     return hashlib.sha256(json.dumps(key, sort_keys=True).encode()).hexdigest()[:16]
 
 
@@ -204,14 +212,40 @@ def backbone_name(config: TrainConfig) -> str:
     return load_checkpoint(source).config.backbone
 
 
+def _model_config(config: TrainConfig, n_heads: int = 1) -> ModelConfig:
+    return ModelConfig(
+        mode=config.mode,
+        n_domains=n_heads,
+        backbone=backbone_name(config),
+        tuned_blocks=config.tune_blocks,
+    )
+
+
 def initial_network(config: TrainConfig, n_heads: int, shared: dict[str, torch.Tensor]) -> TIMRNet:
-    """``shared`` conv1-fc5, fresh heads for ``n_heads`` domains, conv1-3 frozen."""
-    net = TIMRNet(ModelConfig(mode=config.mode, n_domains=n_heads, backbone=backbone_name(config)))
-    net.load_state_dict(shared, strict=False)
+    """``shared`` conv1-fc5, fresh heads for ``n_heads`` domains, conv1-3 frozen (but the
+    trunk's last ``tune_blocks`` blocks, which train)."""
+    net = TIMRNet(_model_config(config, n_heads))
+    _, unexpected = net.load_state_dict(shared, strict=False)
+    if unexpected:
+        raise ValueError(
+            f"the backbone checkpoint has fine-tuned trunk blocks ({unexpected[0]} ...) that "
+            f"--tune-blocks {config.tune_blocks} would drop: pass at least as many"
+        )
     net.reset_heads(torch.Generator().manual_seed(config.seed))
     for p in net.backbone.parameters():
         p.requires_grad_(False)
+    if config.tune_blocks:
+        assert isinstance(net.backbone, LiteBackbone)  # ModelConfig checked the backbone
+        net.backbone.make_tail_trainable()
     return net
+
+
+def maps_of(net: TIMRNet) -> MapsOf:
+    """How ``net`` reads a cached frame: the cached maps, or through its fine-tuned tail."""
+    if net.config.tuned_blocks:
+        assert isinstance(net.backbone, LiteBackbone)
+        return maps_through(net.backbone)
+    return cached_maps
 
 
 def shared_state(net: TIMRNet) -> dict[str, torch.Tensor]:
@@ -222,10 +256,12 @@ def shared_state(net: TIMRNet) -> dict[str, torch.Tensor]:
     }
 
 
-def activation_rms(net: TIMRNet, probe: torch.Tensor) -> tuple[float, float]:
-    """RMS of conv4 and fc5 activations (eval mode) on ``probe`` conv3 features."""
+def activation_rms(net: TIMRNet, probe: list[Draw]) -> tuple[float, float]:
+    """RMS of conv4 and fc5 activations (eval mode) on the ``probe`` samples' features (as
+    ``net`` reads them: through its own tail when it has one)."""
     with torch.no_grad():
-        x4 = F.relu(net.conv4(probe.flatten(1)))
+        features = torch.cat([d.read(maps_of(net)).confidence_features for d in probe])
+        x4 = F.relu(net.conv4(features.flatten(1)))
         x5 = F.relu(net.fc5(x4))
     return float(x4.pow(2).mean().sqrt()), float(x5.pow(2).mean().sqrt())
 
@@ -233,11 +269,11 @@ def activation_rms(net: TIMRNet, probe: torch.Tensor) -> tuple[float, float]:
 def export_network(
     config: TrainConfig,
     state: dict[str, torch.Tensor],
-    probe: torch.Tensor,
+    probe: list[Draw],
     ref: tuple[float, float],
 ) -> TIMRNet:
     """A one-domain tracking network from ``state``, conv4/fc5 rescaled to ``ref`` RMS."""
-    net = TIMRNet(ModelConfig(mode=config.mode, backbone=backbone_name(config)))
+    net = TIMRNet(_model_config(config))
     net.load_state_dict(state, strict=False)
     net.eval()
     with torch.no_grad():
@@ -283,6 +319,9 @@ def _optimiser(net: TIMRNet, config: TrainConfig) -> torch.optim.Optimizer:
         {"params": body, "lr": config.lr},
         {"params": heads, "lr": config.lr * config.head_lr_multiplier},
     ]
+    tail = [p for p in net.backbone.parameters() if p.requires_grad]
+    if tail:  # the fine-tuned trunk blocks (MDNet fine-tunes its conv layers at lr / 10)
+        groups.append({"params": tail, "lr": config.lr * config.trunk_lr_multiplier})
     if config.optimiser == "adam":
         return torch.optim.Adam(groups, lr=config.lr, weight_decay=config.weight_decay)
     return torch.optim.SGD(
@@ -308,26 +347,33 @@ def _step(
 
 
 def train_visit(
-    net: TIMRNet, opt: torch.optim.Optimizer, batch: Batch, head: int, clip: float
+    net: TIMRNet,
+    opt: torch.optim.Optimizer,
+    batch: Batch | Callable[[], Batch],
+    head: int,
+    clip: float,
 ) -> tuple[float, float, float, float]:
     """A Transformation-Net step, then a Confidence-Net step, on one domain's head.
 
-    -> (transformation loss, accuracy, confidence loss, accuracy)."""
+    ``batch``: the visit's features, or how to read them before each step (a fine-tuned
+    tail: the first step changes its weights). -> (transformation loss, accuracy,
+    confidence loss, accuracy)."""
     net.train()
-    trans, _ = net(batch.transform_features, head)
+    first = batch() if callable(batch) else batch
+    trans, _ = net(first.transform_features, head)
     t_loss, t_acc = _step(
-        net, opt, trans.reshape(-1, trans.shape[-1]), batch.transform_labels.reshape(-1), clip
+        net, opt, trans.reshape(-1, trans.shape[-1]), first.transform_labels.reshape(-1), clip
     )
-    _, conf = net(batch.confidence_features, head)
-    c_loss, c_acc = _step(net, opt, conf, batch.confidence_labels, clip)
+    second = batch() if callable(batch) else batch
+    _, conf = net(second.confidence_features, head)
+    c_loss, c_acc = _step(net, opt, conf, second.confidence_labels, clip)
     return t_loss, t_acc, c_loss, c_acc
 
 
-def _probe(domains: list[Domain], config: TrainConfig) -> torch.Tensor:
-    """Fixed conv3 features (each domain's first-frame positives and negatives)."""
+def _probe(domains: list[Domain], config: TrainConfig) -> list[Draw]:
+    """Fixed samples (one frame's positives and negatives per domain) for activation_rms."""
     rng = np.random.default_rng(config.seed + 17)
-    feats = [draw_batch(d, rng, config.mode, 1, 8, 24).confidence_features for d in domains]
-    return torch.cat(feats)
+    return [draw_samples(d, rng, config.mode, 1, 8, 24) for d in domains]
 
 
 def _config_dict(config: TrainConfig) -> dict[str, Any]:
@@ -385,6 +431,7 @@ def train(
     probe = _probe(domains, config)
     ref = activation_rms(net, probe)
     opt = _optimiser(net, config)
+    read = maps_of(net)
     torch_rng = torch.Generator().manual_seed(config.seed)
     net.dropout_generator = torch_rng
 
@@ -484,7 +531,7 @@ def train(
             order = [int(i) for i in rng.permutation(len(domains))]
         d = int(order.pop())
         head = d if config.domains == "md" else 0
-        batch = draw_batch(
+        draw = draw_samples(
             domains[d],
             rng,
             config.mode,
@@ -492,7 +539,7 @@ def train(
             config.positives,
             config.negatives,
         )
-
+        batch = functools.partial(draw.read, read) if config.tune_blocks else draw.read()
         losses = train_visit(net, opt, batch, head, config.grad_clip)
         for key, value in zip(window, losses, strict=True):
             window[key].append(value)
