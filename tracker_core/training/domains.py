@@ -5,6 +5,11 @@ training frame is reduced once to the dense conv3 map of a search region around 
 ground-truth box (the tracker's own feature path, ``Backbone.dense``), kept in fp16. Every
 training sample of a visit is then a bilinear read of that map (``sample_cells``): fresh
 random boxes every visit at the cost of a few milliseconds, no crops.
+
+With fine-tuned trunk blocks (``TrainConfig.tune_blocks``) a frame keeps the maps before
+them and their input instead (``FrameMap.tail_input``); a visit's sample boxes are drawn
+once (``Draw``) and read through the blocks' current weights before each step
+(``maps_through``).
 """
 
 from __future__ import annotations
