@@ -22,7 +22,7 @@ from tracker_core.runner import track_sequence
 from tracker_core.tracker import TIMRTracker
 from tracker_core.training import TrainConfig, train
 from tracker_core.training import loop as training_loop
-from tracker_core.training.domains import build_domain, draw_batch, draw_samples, pick_frames
+from tracker_core.training.domains import build_domain, draw_samples, pick_frames
 from tracker_core.training.loop import activation_rms, export_network, state_path
 from tracker_core.training.matconvnet import VGG_M_SHAPES, load_vgg_m, read_vgg_m_convs
 
@@ -99,9 +99,9 @@ def test_pick_frames_spreads_and_skips_missing_boxes():
     assert list(pick_frames(seq, 50)) == list(range(10))
 
 
-def test_draw_batch_mt_is_balanced_and_labelled(domain):
+def test_drawn_samples_mt_are_balanced_and_labelled(domain):
     rng = np.random.default_rng(0)
-    batch = draw_batch(domain, rng, "mt", 3, 32, 96)
+    batch = draw_samples(domain, rng, "mt", 3, 32, 96).read()
     n = len(batch.transform_features)
     assert batch.transform_features.shape[1:] == (512, 3, 3)
     assert batch.transform_labels.shape == (n, 3)
@@ -113,8 +113,8 @@ def test_draw_batch_mt_is_balanced_and_labelled(domain):
     assert 0 < int((labels == 0).sum()) <= 96
 
 
-def test_draw_batch_st(domain):
-    batch = draw_batch(domain, np.random.default_rng(1), "st", 2, 8, 8)
+def test_drawn_samples_st(domain):
+    batch = draw_samples(domain, np.random.default_rng(1), "st", 2, 8, 8).read()
     assert batch.transform_labels.shape[1] == 1
     assert int(batch.transform_labels.max()) < 11
 
@@ -200,25 +200,30 @@ def test_sd_uses_one_head_set(root, tmp_path):
     assert sum(k.startswith("transform_heads.") and k.endswith("weight") for k in saved["net"]) == 1
 
 
-def test_interrupted_training_resumes_to_the_same_weights(root, tmp_path, monkeypatch):
-    config = _tiny_config()
-    whole = load_checkpoint(_train(config, [root], tmp_path / "whole.pt")).state_dict
-
+def _cut_and_resume(config, root, out, monkeypatch, cut_at: int, **kw):
+    """Train ``config`` with a KeyboardInterrupt at visit call ``cut_at``, then again from
+    its saved state: -> the resumed run's checkpoint weights."""
     real = training_loop.train_visit
     calls = {"n": 0}
 
     def dying(*args, **kwargs):
         calls["n"] += 1
-        if calls["n"] == 9:  # after the validation (and state save) at visit 6
+        if calls["n"] == cut_at:
             raise KeyboardInterrupt
         return real(*args, **kwargs)
 
     monkeypatch.setattr(training_loop, "train_visit", dying)
-    out = tmp_path / "cut.pt"
     with pytest.raises(KeyboardInterrupt):
-        _train(config, [root], out)
+        _train(config, [root], out, **kw)
     monkeypatch.setattr(training_loop, "train_visit", real)
-    resumed = load_checkpoint(_train(config, [root], out)).state_dict
+    return load_checkpoint(_train(config, [root], out, **kw)).state_dict
+
+
+def test_interrupted_training_resumes_to_the_same_weights(root, tmp_path, monkeypatch):
+    config = _tiny_config()
+    whole = load_checkpoint(_train(config, [root], tmp_path / "whole.pt")).state_dict
+    # cut after the validation (and state save) at visit 6
+    resumed = _cut_and_resume(config, root, tmp_path / "cut.pt", monkeypatch, 9)
     for key, value in whole.items():
         torch.testing.assert_close(resumed[key], value, rtol=0, atol=0, msg=key)
 
@@ -242,31 +247,15 @@ def test_fine_tuning_the_trunk_tail_ships_its_blocks_and_resumes(root, tmp_path,
     assert {k.split(".")[3] for k in trunk} == {"10"}  # only the last block
     assert {v.dtype for v in trunk.values()} == {torch.float32}
     imagenet = LiteBackbone(BACKBONES["lite0"], tuned_blocks=1).state_dict()
-    changed = [
-        k for k, v in imagenet.items() if not torch.equal(ckpt.state_dict[f"backbone.{k}"], v)
-    ]
-    assert changed  # it trained
+    tuned = ckpt.state_dict
+    assert any(not torch.equal(tuned[f"backbone.{k}"], v) for k, v in imagenet.items())
     net = build_network(ckpt)
     tracker = TIMRTracker(net, FAST, seed=0)
     seq = easy_clip(4, seed=10).to_sequence("A")
     frames = list(track_sequence(tracker, seq, Box.from_xywh(*seq.groundtruth[0]), 0, 4))
     assert len(frames) == 4
-
-    real = training_loop.train_visit
-    calls = {"n": 0}
-
-    def dying(*args, **kwargs):
-        calls["n"] += 1
-        if calls["n"] == 3:  # after the validation (and state save) at visit 2
-            raise KeyboardInterrupt
-        return real(*args, **kwargs)
-
-    monkeypatch.setattr(training_loop, "train_visit", dying)
-    out = tmp_path / "cut.pt"
-    with pytest.raises(KeyboardInterrupt):
-        _train(config, [root], out, keep="last")
-    monkeypatch.setattr(training_loop, "train_visit", real)
-    resumed = load_checkpoint(_train(config, [root], out, keep="last")).state_dict
+    # cut after the validation (and state save) at visit 2
+    resumed = _cut_and_resume(config, root, tmp_path / "cut.pt", monkeypatch, 3, keep="last")
     for key, value in ckpt.state_dict.items():
         torch.testing.assert_close(resumed[key], value, rtol=0, atol=0, msg=key)
 

@@ -244,16 +244,3 @@ def draw_samples(
         tuple(neg),
         cell_stride,
     )
-
-
-def draw_batch(
-    domain: Domain,
-    rng: np.random.Generator,
-    mode: Mode,
-    n_frames: int,
-    n_pos: int,
-    n_neg: int,
-    cell_stride: float = BOX_CELL_STRIDE,
-) -> Batch:
-    """``draw_samples`` read from the cached maps (a frozen trunk)."""
-    return draw_samples(domain, rng, mode, n_frames, n_pos, n_neg, cell_stride).read()
