@@ -8,7 +8,9 @@ training visit a few milliseconds instead of ~1 s of crops. conv4, fc5 and the h
 (fc6-fc9: one set per domain in MD, one shared set in SD) train, as the thesis'
 Algorithm: each visit runs one Transformation-Net step and then one Confidence-Net step
 on one domain, each loss touching only its own head (the other is untouched: SGD skips
-parameters without gradient).
+parameters without gradient). ``tune_blocks`` makes the ImageNet trunk's last blocks train
+too, from its weights, at ``trunk_lr_multiplier`` x the lr: the cache then keeps their
+input, and each step runs them (``maps_of``).
 
 Validation measures what matters: the tracker (its online adaptation included) runs on
 held-out *training* sequences and the mean AUC of their first frames is the score. The
