@@ -43,7 +43,13 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from tracker_core.efficientnet import LiteTrunk, imagenet_lite0_state, normalise, split_at_first_tap
+from tracker_core.efficientnet import (
+    LiteTrunk,
+    TrunkPart,
+    imagenet_lite0_state,
+    normalise,
+    split_at_first_tap,
+)
 from tracker_core.patches import MapGeometry
 
 #: Finest map at stride 8 with cell c centred on input pixel 8c; regions grow in steps of
@@ -152,11 +158,12 @@ def _frozen(module: nn.Module, x: torch.Tensor) -> Callable[[torch.Tensor], Any]
 
 def _bf16_tail_run(trunk: LiteTrunk, x: torch.Tensor) -> TrunkRun:
     """The trunk with the blocks after its first tap in bfloat16 (weights and activations;
-    the first tap's map, and both maps handed out, float32)."""
+    the first tap's map, and both maps handed out, float32). Converts ``trunk``'s blocks in
+    place: it is the caller's own copy."""
     front, back = split_at_first_tap(trunk)
     run_front = _frozen(front, x)
     h = run_front(x)
-    run_back = _frozen(copy.deepcopy(back).to(torch.bfloat16), h.bfloat16())
+    run_back = _frozen(back.to(torch.bfloat16), h.bfloat16())
 
     def run(x: torch.Tensor) -> tuple[torch.Tensor, ...]:
         h = run_front(x)
@@ -280,22 +287,17 @@ class LiteBackbone(nn.Module):
         training cache keeps of a region, so that the tail can run on it with gradients."""
         if not self.tuned_blocks:
             raise ValueError("no fine-tuned blocks")
-        h = F.relu6(self.trunk.stem(normalise(image_tensor(image))))
-        first = len(self.trunk.blocks) - self.tuned_blocks
-        tap = None
-        for i, block in enumerate(list(self.trunk.blocks)[:first]):
-            h = block(h)
-            if i == self.trunk.taps[0]:
-                tap = h * self.scales[0]
-        assert tap is not None  # the tail starts after the first tap
-        return FeatureMaps((tap,), self.trunk.strides[:1], self.offsets[:1]), h
+        front, _ = split_at_first_tap(self.trunk)
+        tap = front(normalise(image_tensor(image)))
+        blocks = list(self.trunk.blocks)
+        between = TrunkPart(None, blocks[self.trunk.taps[0] + 1 : len(blocks) - self.tuned_blocks])
+        first = FeatureMaps((tap * self.scales[0],), self.trunk.strides[:1], self.offsets[:1])
+        return first, between(tap)
 
     def run_tail(self, first: FeatureMaps, tail_input: torch.Tensor) -> FeatureMaps:
         """Both maps from ``tail_inputs``' output, through the tail's current weights (with
         autograd when they are parameters: see ``make_tail_trainable``)."""
-        h = tail_input
-        for block in self.tail():
-            h = block(h)
+        h = TrunkPart(None, self.tail())(tail_input)
         return FeatureMaps((first.maps[0], h * self.scales[-1]), self.trunk.strides, self.offsets)
 
     def make_tail_trainable(self) -> list[nn.Parameter]:

@@ -156,16 +156,15 @@ def build_domain(
     them and their input are cached instead of the full maps."""
     frames = []
     w, h = seq.width, seq.height
-    tuned = isinstance(backbone, LiteBackbone) and backbone.tuned_blocks > 0
+    tuned = backbone if isinstance(backbone, LiteBackbone) and backbone.tuned_blocks else None
     for i in pick_frames(seq, n_frames):
         box = clip_cxcywh(xywh_to_cxcywh(seq.groundtruth[i][None]), w, h)[0]
         region = region_around(
             box, None, margin_cells, MAX_REGION_PX, cell_stride, backbone.geometry, region_scale
         )
         image = region.render(as_rgb(seq.frame(int(i))))
-        if tuned:
-            assert isinstance(backbone, LiteBackbone)
-            first, tail_input = backbone.tail_inputs(image)
+        if tuned is not None:
+            first, tail_input = tuned.tail_inputs(image)
             frames.append(FrameMap(int(i), box, region, first.half(), tail_input.half()))
         else:
             frames.append(FrameMap(int(i), box, region, backbone.dense_maps(image).half()))
