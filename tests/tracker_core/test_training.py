@@ -228,6 +228,46 @@ def test_interrupted_training_resumes_to_the_same_weights(root, tmp_path, monkey
         torch.testing.assert_close(resumed[key], value, rtol=0, atol=0, msg=key)
 
 
+def test_fold_average_warms_up_then_decays():
+    net = TIMRNet(ModelConfig(mode="mt"))
+    average = training_loop.shared_state(net)
+    with torch.no_grad():
+        net.fc5.weight.add_(1.0)
+    start = average["fc5.weight"].clone()
+    training_loop.fold_average(average, net, 0.998, visit=0)  # warm-up: d = 1 / 10
+    torch.testing.assert_close(average["fc5.weight"], start + 0.9)
+    training_loop.fold_average(average, net, 0.5, visit=1000)  # d = min(0.5, ~1) = 0.5
+    torch.testing.assert_close(average["fc5.weight"], start + 0.95)
+    assert not any(k.startswith(("transform_heads.", "confidence_heads.")) for k in average)
+
+
+def test_the_weight_average_is_what_validation_sees_and_ships(root, tmp_path, monkeypatch):
+    """--weight-average: the checkpoint holds the moving average, not the last weights
+    (the state keeps both), and an interrupted run resumes to the same average."""
+    config = _tiny_config(weight_average=0.9, lr=0.01)
+    whole = _train(config, [root], tmp_path / "whole.pt", keep="last")
+    shipped = load_checkpoint(whole).state_dict
+    saved = torch.load(state_path(whole), weights_only=False)
+    _train(_tiny_config(lr=0.01), [root], tmp_path / "plain.pt", keep="last")
+    plain = torch.load(state_path(tmp_path / "plain.pt"), weights_only=False)
+    for key in ("conv4.weight", "fc5.weight"):
+        # the same steps (the average does not feed back into training) ...
+        torch.testing.assert_close(saved["net"][key], plain["net"][key], rtol=0, atol=0)
+        # ... but another result (export rescales the layer: compare directions)
+        last, avg = saved["net"][key].flatten(), saved["average"][key].flatten()
+        assert float((last - avg).norm()) > 1e-4 * float(last.norm())
+        direction = shipped[key].flatten().float()
+        assert float(torch.nn.functional.cosine_similarity(direction, avg, dim=0)) > 0.999
+    resumed = _cut_and_resume(config, root, tmp_path / "cut.pt", monkeypatch, 9, keep="last")
+    for key, value in shipped.items():
+        torch.testing.assert_close(resumed[key], value, rtol=0, atol=0, msg=key)
+
+
+def test_weight_average_range_is_checked():
+    with pytest.raises(ValueError, match="weight_average"):
+        TrainConfig(weight_average=1.0)
+
+
 def test_fine_tuning_the_trunk_tail_ships_its_blocks_and_resumes(root, tmp_path, monkeypatch):
     """--tune-blocks: the last trunk blocks train (from ImageNet's weights), go in the
     checkpoint in float32, track, and an interrupted run resumes to the same weights."""

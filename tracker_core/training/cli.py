@@ -74,6 +74,13 @@ def add_parser(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None
     tr.add_argument("--optimiser", choices=("sgd", "adam"), default=d.optimiser)
     tr.add_argument("--lr", type=float, default=d.lr)
     tr.add_argument(
+        "--weight-average",
+        type=float,
+        default=d.weight_average,
+        help="validate and keep an exponential moving average of the shared weights with "
+        "this decay per visit (e.g. 0.998); 0 = the weights as trained",
+    )
+    tr.add_argument(
         "--keep",
         choices=("best", "last"),
         default="best",
@@ -104,6 +111,7 @@ def cmd_train(args: argparse.Namespace) -> int:
             region_scale=args.region_scale,
             tune_blocks=args.tune_blocks,
             trunk_lr_multiplier=args.trunk_lr_multiplier,
+            weight_average=args.weight_average,
         )
         tracker_params = with_overrides(
             TrackerParams(mode=args.mode, region_scale=args.region_scale), args.set

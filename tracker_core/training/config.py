@@ -45,6 +45,9 @@ class TrainConfig:
     momentum: float = 0.9
     weight_decay: float = 0.0005
     grad_clip: float = 10.0
+    # the shared weights (conv4-fc5, tuned trunk blocks) that validation and the checkpoint
+    # use: an exponential moving average with this decay per visit; 0 = the last weights
+    weight_average: float = 0.0
     # --- validation by tracking AUC, early stopping
     validate_every: int = 500  # visits
     patience: int = 4  # validations without improvement before stopping
@@ -58,5 +61,7 @@ class TrainConfig:
             raise ValueError(f"optimiser must be 'sgd' or 'adam', got {self.optimiser!r}")
         if self.tune_blocks < 0 or self.trunk_lr_multiplier < 0:
             raise ValueError("tune_blocks and trunk_lr_multiplier must be >= 0")
+        if not 0.0 <= self.weight_average < 1.0:
+            raise ValueError(f"weight_average must be in [0, 1), got {self.weight_average}")
         if min(self.visits, self.validate_every, self.frames_per_domain, self.frames_per_visit) < 1:
             raise ValueError("visits, validate_every, frames_per_domain, frames_per_visit: >= 1")

@@ -258,6 +258,17 @@ def shared_state(net: TIMRNet) -> dict[str, torch.Tensor]:
     }
 
 
+def fold_average(average: dict[str, torch.Tensor], net: TIMRNet, decay: float, visit: int) -> None:
+    """One step of the shared weights' moving average, in place: ``decay`` per visit,
+    warmed up as TensorFlow's ExponentialMovingAverage (min(decay, (1 + t) / (10 + t))), so
+    the first visits do not pin it to the initial weights."""
+    d = min(decay, (1 + visit) / (10 + visit))
+    with torch.no_grad():
+        for key, value in net.state_dict().items():
+            if key in average and value.is_floating_point():
+                average[key].lerp_(value, 1.0 - d)
+
+
 def activation_rms(net: TIMRNet, probe: list[Draw]) -> tuple[float, float]:
     """RMS of conv4 and fc5 activations (eval mode) on the ``probe`` samples' features (as
     ``net`` reads them: through its own tail when it has one)."""
@@ -389,6 +400,7 @@ SCHEDULE_FIELDS = ("visits", "validate_every", "patience")
 
 def _same_run(saved: dict[str, Any], config: TrainConfig) -> bool:
     now = _config_dict(config)
+    saved = {**_config_dict(TrainConfig()), **saved}  # a field added later: its default ran
     return {k: v for k, v in saved.items() if k not in SCHEDULE_FIELDS} == {
         k: v for k, v in now.items() if k not in SCHEDULE_FIELDS
     }
@@ -439,6 +451,7 @@ def train(
 
     history: list[dict[str, Any]] = []
     best: dict[str, Any] = {"auc": -1.0, "visit": -1, "state": shared_state(net)}
+    average = shared_state(net) if config.weight_average else None
     visit, bad = 0, 0
     order: list[int] = []  # domains left in this cycle (popped from the end)
     elapsed_before = 0.0
@@ -453,6 +466,8 @@ def train(
         torch_rng.set_state(saved["torch_rng"])
         history, best, visit, bad = saved["history"], saved["best"], saved["visit"], saved["bad"]
         order[:] = saved["order"]
+        if average is not None:
+            average = saved["average"]
         elapsed_before = saved["elapsed"]
         log.info("resumed from %s at visit %d (best AUC %.3f)", sp, visit, best["auc"])
 
@@ -469,6 +484,7 @@ def train(
             "visit": visit,
             "bad": bad,
             "order": list(order),
+            "average": average,
             "elapsed": elapsed_before + time.perf_counter() - t_start,
         }
         sp.parent.mkdir(parents=True, exist_ok=True)
@@ -476,8 +492,14 @@ def train(
         torch.save(payload, tmp)
         tmp.replace(sp)
 
+    def current() -> dict[str, torch.Tensor]:
+        """The shared weights that validation sees and the checkpoint would keep."""
+        if average is None:
+            return shared_state(net)
+        return {k: v.clone() for k, v in average.items()}
+
     def write_best(last: bool = False) -> None:
-        state = shared_state(net) if last else best["state"]
+        state = current() if last else best["state"]
         final = export_network(config, state, probe, ref)
         meta = {
             "kind": "offline-trained",
@@ -498,7 +520,7 @@ def train(
     def run_validation() -> bool:
         """Validate at ``visit``; True when training should stop."""
         nonlocal bad
-        state = shared_state(net)
+        state = current()
         scores = validate(
             export_network(config, state, probe, ref), split.validation, config, tracker_params
         )
@@ -543,6 +565,8 @@ def train(
         )
         batch = functools.partial(draw.read, read) if config.tune_blocks else draw.read()
         losses = train_visit(net, opt, batch, head, config.grad_clip)
+        if average is not None:
+            fold_average(average, net, config.weight_average, visit)
         for key, value in zip(window, losses, strict=True):
             window[key].append(value)
         visit += 1
@@ -560,7 +584,7 @@ def train(
                 log.info("no gain for %d validations: stopping", config.patience)
                 break
     if not split.validation:
-        best.update(state=shared_state(net), visit=visit)
+        best.update(state=current(), visit=visit)
     write_best(last=keep == "last")
     save_state()
     return out
