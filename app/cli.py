@@ -44,6 +44,7 @@ from tracker_core.runner import boxes_xywh, create_tracker, trace_header, track_
 from tracker_core.synthetic import SyntheticConfig, make_sequence
 from tracker_core.trace import FrameTrace, TraceHeader, TraceWriter
 from tracker_core.training.cli import add_parser as add_train_parser
+from tracker_core.training.cli import add_soup_parser
 
 log = logging.getLogger("timr")
 
@@ -308,6 +309,7 @@ def build_parser() -> argparse.ArgumentParser:
     track.set_defaults(func=cmd_track)
     _add_eval(sub)
     add_train_parser(sub)
+    add_soup_parser(sub)
     from tracker_core.layerdrop.cli import add_parser as add_fasttrain
 
     add_fasttrain(sub)

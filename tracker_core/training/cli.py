@@ -90,6 +90,43 @@ def add_parser(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None
     tr.set_defaults(func=cmd_train)
 
 
+def add_soup_parser(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
+    so = sub.add_parser(
+        "soup",
+        help="average the weights of several `timr train` runs of one config into one model",
+        description="Average the shared weights (conv4-fc5, fine-tuned trunk blocks) that "
+        "several training runs of one config (other seeds) kept, and export one checkpoint. "
+        "Each RUN is a checkpoint written by `timr train`, with its RUN.state beside it.",
+    )
+    so.add_argument("runs", type=Path, nargs="+", metavar="RUN", help="a timr train checkpoint")
+    so.add_argument(
+        "--data",
+        type=Path,
+        action="append",
+        required=True,
+        help="the runs' dataset root (the export's activation probe); repeatable",
+    )
+    so.add_argument("--out", type=Path, required=True, help="the averaged checkpoint (.pt)")
+    so.set_defaults(func=cmd_soup)
+
+
+def _command() -> str:
+    """The command line, for checkpoint metadata (empty when not run as `timr ...`)."""
+    return "timr " + shlex.join(sys.argv[1:]) if sys.argv[1:2] in (["train"], ["soup"]) else ""
+
+
+def cmd_soup(args: argparse.Namespace) -> int:
+    from tracker_core.training.soup import soup
+
+    try:
+        out = soup(args.runs, args.data, args.out, command=_command())
+    except (ValueError, FileNotFoundError) as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+    logging.getLogger(__name__).info("wrote %s", out)
+    return 0
+
+
 def cmd_train(args: argparse.Namespace) -> int:
     from tracker_core.training.loop import train
 
@@ -116,13 +153,12 @@ def cmd_train(args: argparse.Namespace) -> int:
         tracker_params = with_overrides(
             TrackerParams(mode=args.mode, region_scale=args.region_scale), args.set
         )
-        command = "timr " + shlex.join(sys.argv[1:]) if sys.argv[1:2] == ["train"] else ""
         out = train(
             config,
             args.data,
             args.out,
             restart=args.restart,
-            command=command,
+            command=_command(),
             keep=args.keep,
             tracker_params=tracker_params,
         )

@@ -258,6 +258,14 @@ def shared_state(net: TIMRNet) -> dict[str, torch.Tensor]:
     }
 
 
+def shared_state_of(saved: dict[str, Any], config: TrainConfig) -> dict[str, torch.Tensor]:
+    """The last shared weights in a saved training state (``config``'s moving average when
+    it keeps one): what ``keep="last"`` exported."""
+    if config.weight_average:
+        return saved["average"]
+    return {k: v for k, v in saved["net"].items() if not k.startswith(_HEAD_PREFIXES)}
+
+
 def fold_average(average: dict[str, torch.Tensor], net: TIMRNet, decay: float, visit: int) -> None:
     """One step of the shared weights' moving average, in place: ``decay`` per visit,
     warmed up as TensorFlow's ExponentialMovingAverage (min(decay, (1 + t) / (10 + t))), so
@@ -393,6 +401,40 @@ def _config_dict(config: TrainConfig) -> dict[str, Any]:
     return dataclasses.asdict(config)
 
 
+@dataclass(frozen=True)
+class Basis:
+    """What a config's training and its exports share: the split, the initial shared
+    weights, the cached domains, and the probe whose activation scale (``ref``, the
+    untrained network's) every exported network is rescaled to."""
+
+    split: Split
+    shared: dict[str, torch.Tensor]
+    domains: list[Domain]
+    probe: list[Draw]
+    ref: tuple[float, float]
+
+
+def prepare(config: TrainConfig, roots: list[Path], cache_dir: Path) -> Basis:
+    split = split_sequences([Path(r) for r in roots], config.validation)
+    shared = initial_shared_state(config)
+    untrained = initial_network(config, 1, shared)
+    log.info(
+        "caching conv3 maps: %d training sequences, %d synthetic; validation: %s",
+        len(split.train),
+        config.synthetic_domains,
+        ", ".join(s.name for s in split.validation) or "none",
+    )
+    domains = cached_domains(config, split, untrained, roots, cache_dir)
+    log.info(
+        "cached %d domains, %d frames, %.0f MB",
+        len(domains),
+        sum(len(d.frames) for d in domains),
+        sum(d.nbytes for d in domains) / 1e6,
+    )
+    probe = _probe(domains, config)
+    return Basis(split, shared, domains, probe, activation_rms(untrained, probe))
+
+
 # How long to train and how often to validate may change between a run and its resumption
 # (e.g. a longer budget); everything else must match the saved state.
 SCHEDULE_FIELDS = ("visits", "validate_every", "patience")
@@ -423,27 +465,11 @@ def train(
     weights instead of the best (equal-budget comparisons); the state keeps both."""
     t_start = time.perf_counter()
     out = Path(out)
-    split = split_sequences([Path(r) for r in roots], config.validation)
+    basis = prepare(config, roots, out.parent / ".timr-cache")
+    split, domains, probe, ref = basis.split, basis.domains, basis.probe, basis.ref
     rng = np.random.default_rng(config.seed)
-    shared = initial_shared_state(config)
-    backbone_net = initial_network(config, 1, shared)
-    log.info(
-        "caching conv3 maps: %d training sequences, %d synthetic; validation: %s",
-        len(split.train),
-        config.synthetic_domains,
-        ", ".join(s.name for s in split.validation) or "none",
-    )
-    domains = cached_domains(config, split, backbone_net, roots, out.parent / ".timr-cache")
-    log.info(
-        "cached %d domains, %d frames, %.0f MB",
-        len(domains),
-        sum(len(d.frames) for d in domains),
-        sum(d.nbytes for d in domains) / 1e6,
-    )
     n_heads = len(domains) if config.domains == "md" else 1
-    net = initial_network(config, n_heads, shared)
-    probe = _probe(domains, config)
-    ref = activation_rms(net, probe)
+    net = initial_network(config, n_heads, basis.shared)
     opt = _optimiser(net, config)
     read = maps_of(net)
     torch_rng = torch.Generator().manual_seed(config.seed)
