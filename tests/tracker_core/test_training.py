@@ -263,6 +263,14 @@ def test_the_weight_average_is_what_validation_sees_and_ships(root, tmp_path, mo
         torch.testing.assert_close(resumed[key], value, rtol=0, atol=0, msg=key)
 
 
+def test_keeping_the_untrained_network_is_said(root, tmp_path, caplog):
+    """lr 0: no validation can beat the untrained network, and the log says it was kept."""
+    with caplog.at_level("WARNING", logger="tracker_core.training.loop"):
+        out = _train(_tiny_config(lr=0.0, visits=4, validate_every=2), [root], tmp_path / "m.pt")
+    assert load_checkpoint(out).meta["best_visit"] == 0
+    assert "the checkpoint is untrained" in caplog.text
+
+
 def test_weight_average_range_is_checked():
     with pytest.raises(ValueError, match="weight_average"):
         TrainConfig(weight_average=1.0)

@@ -16,6 +16,8 @@ Validation measures what matters: the tracker (its online adaptation included) r
 held-out *training* sequences and the mean AUC of their first frames is the score. The
 untrained network is validated first, so "best" can be "no offline training"; the best
 checkpoint is kept, and training stops after ``patience`` validations without a gain.
+With ``weight_average``, validation and the checkpoint see an exponential moving average
+of the shared weights instead of the last ones (it never feeds back into the steps).
 
 Feature scale. Online learning rates were tuned for the random conv4-fc5; a trained fc5
 whose activations grow many-fold would make them diverge (NOTES-cpu). Every exported
@@ -415,6 +417,7 @@ class Basis:
 
 
 def prepare(config: TrainConfig, roots: list[Path], cache_dir: Path) -> Basis:
+    """Split ``roots``, read the initial weights, build (or load) the domain caches."""
     split = split_sequences([Path(r) for r in roots], config.validation)
     shared = initial_shared_state(config)
     untrained = initial_network(config, 1, shared)
@@ -611,6 +614,13 @@ def train(
                 break
     if not split.validation:
         best.update(state=current(), visit=visit)
+    if keep == "best" and best["visit"] == 0 and visit > 0:
+        log.warning(
+            "no validation beat the untrained network (AUC %.3f): the checkpoint is untrained. "
+            "The short validation is noisy (docs/results.md, issue 12 rounds 12-13): consider "
+            "--keep last with a fixed --visits, or another --seed",
+            best["auc"],
+        )
     write_best(last=keep == "last")
     save_state()
     return out
