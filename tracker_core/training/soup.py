@@ -88,7 +88,8 @@ def soup(runs: list[Path], roots: list[Path], out: Path, *, command: str = "") -
     averaged = {
         key: torch.stack([i.state[key].float() for i in ingredients]).mean(0) for key in first.state
     }
-    basis = prepare(first.config, roots, Path(out).parent / ".timr-cache")
+    # the first run's caches, where `timr train` left them (not rebuilt beside ``out``)
+    basis = prepare(first.config, roots, first.path.parent / ".timr-cache")
     network = export_network(first.config, averaged, basis.probe, basis.ref)
     meta = {
         "kind": "offline-trained",
