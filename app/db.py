@@ -70,6 +70,7 @@ CREATE TABLE IF NOT EXISTS annotations (
     frame INTEGER NOT NULL,
     x REAL NOT NULL, y REAL NOT NULL, w REAL NOT NULL, h REAL NOT NULL,
     created_at REAL NOT NULL,
+    rejected TEXT,
     PRIMARY KEY (video_id, frame)
 );
 """
@@ -130,6 +131,9 @@ class AnnotationRecord:
     frame: int
     box: tuple[float, float, float, float]  # xywh, 0-based pixels
     created_at: float
+    # the box the track showed on this frame before the keyframe replaced it, where the two
+    # do not overlap (a wrong box: TIMR runs learn it as a negative); None otherwise
+    rejected: tuple[float, float, float, float] | None = None
 
 
 def _video(row: sqlite3.Row) -> VideoRecord:
@@ -146,8 +150,13 @@ def _run(row: sqlite3.Row) -> RunRecord:
 
 
 def _annotation(row: sqlite3.Row) -> AnnotationRecord:
+    rejected = row["rejected"]
     return AnnotationRecord(
-        row["video_id"], row["frame"], (row["x"], row["y"], row["w"], row["h"]), row["created_at"]
+        row["video_id"],
+        row["frame"],
+        (row["x"], row["y"], row["w"], row["h"]),
+        row["created_at"],
+        None if rejected is None else tuple(float(v) for v in json.loads(rejected)),  # type: ignore[arg-type]
     )
 
 
@@ -158,6 +167,14 @@ _VIDEO_MIGRATIONS = {
     "state": "ALTER TABLE videos ADD COLUMN state TEXT NOT NULL DEFAULT 'ready'",
     "error": "ALTER TABLE videos ADD COLUMN error TEXT",
 }
+#: (table, column) added to the tables below after their first release: an old database
+#: gains them.
+_ANNOTATION_MIGRATIONS = {
+    ("annotations", "rejected"): "ALTER TABLE annotations ADD COLUMN rejected TEXT",
+    ("run_options", "rejected"): (
+        "ALTER TABLE run_options ADD COLUMN rejected TEXT NOT NULL DEFAULT '[]'"
+    ),
+}
 
 
 # ---------------------------------------------------------------------------- annotation
@@ -167,7 +184,8 @@ _ANNOTATION_SCHEMA = """
 CREATE TABLE IF NOT EXISTS run_options (
     run_id TEXT PRIMARY KEY REFERENCES runs(id) ON DELETE CASCADE,
     tracker TEXT NOT NULL,
-    direction TEXT NOT NULL CHECK (direction IN ('forward', 'backward'))
+    direction TEXT NOT NULL CHECK (direction IN ('forward', 'backward')),
+    rejected TEXT NOT NULL DEFAULT '[]'
 );
 CREATE TABLE IF NOT EXISTS annotation_workflows (
     video_id TEXT PRIMARY KEY REFERENCES videos(id) ON DELETE CASCADE,
@@ -232,6 +250,9 @@ class RunOptions:
     direction: Direction
     learn_keyframes: int = 0  # the cap it was queued with (corrections inherit it)
     keyframes: tuple[tuple[int, XYWH], ...] = ()  # (frame, box) it learns from, nearest first
+    # (frame, box): the wrong boxes the keyframes on its start frame and on ``keyframes``
+    # replaced (AnnotationRecord.rejected), learnt as negatives of those frames
+    rejected: tuple[tuple[int, XYWH], ...] = ()
 
 
 @dataclass(frozen=True, slots=True)
@@ -291,8 +312,14 @@ class AnnotationStoreMixin:
     def put_run_options(self, options: RunOptions) -> None:
         with self._tx() as c:
             c.execute(
-                "INSERT OR REPLACE INTO run_options (run_id, tracker, direction) VALUES (?, ?, ?)",
-                (options.run_id, options.tracker, options.direction),
+                "INSERT OR REPLACE INTO run_options (run_id, tracker, direction, rejected) "
+                "VALUES (?, ?, ?, ?)",
+                (
+                    options.run_id,
+                    options.tracker,
+                    options.direction,
+                    json.dumps([[f, *box] for f, box in options.rejected]),
+                ),
             )
             c.execute("DELETE FROM run_keyframes WHERE run_id = ?", (options.run_id,))
             if options.learn_keyframes:
@@ -306,7 +333,11 @@ class AnnotationStoreMixin:
         rows = self._query("SELECT * FROM run_options WHERE run_id = ?", (run_id,))
         if not rows:
             return None
-        options = RunOptions(**dict(rows[0]))
+        row = dict(rows[0])
+        rejected = tuple(
+            (int(r[0]), tuple(float(v) for v in r[1:5])) for r in json.loads(row.pop("rejected"))
+        )
+        options = RunOptions(**row, rejected=rejected)  # type: ignore[arg-type]
         keys = self._query("SELECT * FROM run_keyframes WHERE run_id = ?", (run_id,))
         if not keys:
             return options
@@ -413,6 +444,10 @@ class Store(AnnotationStoreMixin):
                     "ALTER TABLE annotation_workflows ADD COLUMN fallback INTEGER NOT NULL "
                     "DEFAULT 0"
                 )
+            for (table, col), sql in _ANNOTATION_MIGRATIONS.items():
+                have = {r["name"] for r in self._conn.execute(f"PRAGMA table_info({table})")}
+                if col not in have:
+                    self._conn.execute(sql)
             self._conn.execute(f"PRAGMA user_version={SCHEMA_VERSION}")
 
     def close(self) -> None:
@@ -556,9 +591,15 @@ class Store(AnnotationStoreMixin):
     def put_annotation(self, ann: AnnotationRecord) -> None:
         with self._tx() as c:
             c.execute(
-                "INSERT OR REPLACE INTO annotations (video_id, frame, x, y, w, h, created_at) "
-                "VALUES (?, ?, ?, ?, ?, ?, ?)",
-                (ann.video_id, ann.frame, *ann.box, ann.created_at),
+                "INSERT OR REPLACE INTO annotations (video_id, frame, x, y, w, h, created_at, "
+                "rejected) VALUES (?, ?, ?, ?, ?, ?, ?, ?)",
+                (
+                    ann.video_id,
+                    ann.frame,
+                    *ann.box,
+                    ann.created_at,
+                    None if ann.rejected is None else json.dumps(list(ann.rejected)),
+                ),
             )
 
     def list_annotations(self, video_id: str) -> list[AnnotationRecord]:

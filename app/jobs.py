@@ -333,22 +333,31 @@ def ordered_frames(sequence: Sequence, indices: list[int]) -> Iterator[tuple[int
 
 class _TimrStepper:
     """TIMR: initialised on the start frame, then (``keyframes``: the run's options) learning
-    from the user's other keyframes; that learning's time counts in the first frame's."""
+    from the user's other keyframes; that learning's time counts in the first frame's. The
+    boxes ``rejected`` on those frames (and on the start frame, where a run starts there,
+    not where a resume does) are learnt as negatives of their frames."""
 
     def __init__(
-        self, tracker: TIMRTracker, sequence: Sequence, keyframes: tuple[tuple[int, XYWH], ...]
+        self,
+        tracker: TIMRTracker,
+        sequence: Sequence,
+        keyframes: tuple[tuple[int, XYWH], ...],
+        rejected: tuple[tuple[int, XYWH], ...] = (),
     ) -> None:
         self.tracker = tracker
         self._sequence = sequence
         self._keyframes = [(f, Box.from_xywh(*b)) for f, b in keyframes]
+        self._rejected: dict[int, list[Box]] = {}
+        for f, b in rejected:
+            self._rejected.setdefault(f, []).append(Box.from_xywh(*b))
 
     def init(self, frame: np.ndarray, box: Box, index: int) -> FrameTrace:
-        first = self.tracker.initialize(frame, box, index)
+        first = self.tracker.initialize(frame, box, index, self._rejected.get(index, ()))
         if not self._keyframes:
             return first
         t0 = time.perf_counter()
         learnt = self.tracker.learn_keyframes(
-            [(self._sequence.frame(f), b) for f, b in self._keyframes]
+            [(self._sequence.frame(f), b, self._rejected.get(f, ())) for f, b in self._keyframes]
         )
         seconds = time.perf_counter() - t0
         assert learnt is not None
@@ -419,7 +428,11 @@ def _make_stepper(
         if options.keyframes:  # what it learns from besides its start, nearest first
             keys = [{"frame": f, "box": list(b)} for f, b in options.keyframes]
             header = dataclasses.replace(header, model={**header.model, "keyframes": keys})
-        return _TimrStepper(setup.tracker, sequence, options.keyframes), header
+        if options.rejected:  # the wrong boxes it learns as negatives
+            rejected = [{"frame": f, "box": list(b)} for f, b in options.rejected]
+            header = dataclasses.replace(header, model={**header.model, "rejected": rejected})
+        stepper = _TimrStepper(setup.tracker, sequence, options.keyframes, options.rejected)
+        return stepper, header
     peer = make_peer(options.tracker, seed=run.seed)
     header = TraceHeader(
         mode=options.tracker,

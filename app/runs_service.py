@@ -8,6 +8,7 @@ import time
 from collections.abc import Sequence
 from typing import Literal
 
+from app.annotation.merge import iou
 from app.db import (
     LEARN_KEYFRAMES,
     XYWH,
@@ -21,11 +22,16 @@ from app.db import (
 from app.deps import Services
 from app.errors import ApiError
 from app.storage import new_id
+from app.tracks import traced_boxes
 from app.validation import check_box, check_frame, require_run, require_video
 from tracker_core.models import RANDOM_WEIGHTS
 
 #: Runs that may wait in the queue at once (more: 429).
 MAX_QUEUED = 100
+#: A keyframe rejects the box the track showed on its frame when the two overlap by at most
+#: this (the tracker's own negatives' IoU, ``TrackerParams.negative_iou``): a box that
+#: overlaps more was near the target, not on something else.
+REJECT_IOU = 0.3
 
 
 def check_weights(services: Services, name: str | None) -> str:
@@ -83,16 +89,36 @@ def queue_run(
     default: Tracker = "timr-st" if mode == "st" else "timr-mt"
     tracker = tracker or default
     keys: tuple[tuple[int, XYWH], ...] = ()
-    if keyframes is not None:
-        keys = keyframes
-    elif tracker != "csrt":  # the peers ignore it
-        keys = nearest_keyframes(
-            services.store.list_annotations(video.id), start_frame, learn_keyframes
+    rejected: tuple[tuple[int, XYWH], ...] = ()
+    if tracker != "csrt":  # the peers ignore both
+        annotations = services.store.list_annotations(video.id)
+        keys = (
+            keyframes
+            if keyframes is not None
+            else nearest_keyframes(annotations, start_frame, learn_keyframes)
         )
-    services.store.put_run_options(RunOptions(run.id, tracker, direction, learn_keyframes, keys))
+        frames = {start_frame, *(f for f, _ in keys)}
+        rejected = tuple(
+            (a.frame, a.rejected)
+            for a in annotations
+            if a.rejected is not None and a.frame in frames
+        )
+    services.store.put_run_options(
+        RunOptions(run.id, tracker, direction, learn_keyframes, keys, rejected)
+    )
     services.hub.open(run.id)
     services.runs.submit(run.id)
     return run
+
+
+def rejected_box(shown: XYWH | None, box: XYWH, previous: AnnotationRecord | None) -> XYWH | None:
+    """What a keyframe ``box`` rejects on its frame: the box the track ``shown`` there when
+    the two overlap by at most :data:`REJECT_IOU`, else what the keyframe it replaces
+    (``previous``) rejected, if that is still apart from ``box``; else None."""
+    for candidate in (shown, None if previous is None else previous.rejected):
+        if candidate is not None and iou(candidate, box) <= REJECT_IOU:
+            return candidate
+    return None
 
 
 def nearest_keyframes(
@@ -157,7 +183,10 @@ def correct(services: Services, run_id: str, frame: int, box: Sequence[float]) -
     check_frame(frame, video)
     checked = check_box(box, video)
     weights = check_weights(services, run.weights)
-    keyframe = AnnotationRecord(video.id, frame, checked, time.time())
+    previous = {a.frame: a for a in services.store.list_annotations(video.id)}.get(frame)
+    shown = traced_boxes(services.data.trace_path(run.id)).get(frame)
+    rejected = rejected_box(shown, checked, previous)
+    keyframe = AnnotationRecord(video.id, frame, checked, time.time(), rejected)
     services.store.put_annotation(keyframe)
     options = services.store.get_run_options(run.id)
     tracker = None if options is None else options.tracker

@@ -188,10 +188,21 @@ class AnnotationOut(BaseModel):
     frame: int
     box: list[float]
     created_at: float
+    rejected: list[float] | None = Field(
+        None,
+        description="the box the track showed on this frame before this keyframe replaced "
+        "it, where the two overlap by IoU <= 0.3: TIMR runs learn it as a negative",
+    )
 
     @classmethod
     def from_record(cls, a: AnnotationRecord) -> AnnotationOut:
-        return cls(video_id=a.video_id, frame=a.frame, box=list(a.box), created_at=a.created_at)
+        return cls(
+            video_id=a.video_id,
+            frame=a.frame,
+            box=list(a.box),
+            created_at=a.created_at,
+            rejected=None if a.rejected is None else list(a.rejected),
+        )
 
 
 class TrackEntryOut(BaseModel):

@@ -103,6 +103,12 @@ class TrackerParams:
     init_wide_negatives: int = 1000
     init_wide_negative_trans: float = 3.0
     init_wide_region_px: int = 640
+    # ours (issue 14): boxes on a given frame known not to be the target (what an
+    # annotator's correction replaced: ``initialize``'s and ``learn_keyframes``' rejected
+    # boxes) each give this many negatives (the box and boxes overlapping it by IoU >=
+    # ``positive_iou``; only those at IoU <= ``negative_iou`` with the target), first among
+    # that frame's negatives, so the memories keep them. 0: rejected boxes are ignored.
+    rejected_negatives: int = 50
     # --- per-frame samples stored in the memories (3.5.5)
     frame_negatives: int = 15  # 15 negatives per frame
     frame_transform_samples: int = 27  # ours: one grid sample per composite label
@@ -303,6 +309,8 @@ class TrackerParams:
             raise ValueError("motion_prior must be >= 0 and motion_smoothing in (0, 1]")
         if self.init_wide_negatives < 0:
             raise ValueError("init_wide_negatives must be >= 0")
+        if self.rejected_negatives < 0:
+            raise ValueError("rejected_negatives must be >= 0")
         if self.bbox_regression_samples < 0 or self.bbox_regression_alpha <= 0:
             raise ValueError("bbox_regression_samples must be >= 0 and its alpha > 0")
         if self.frame_hard_negatives < 0:

@@ -43,7 +43,7 @@ import dataclasses
 import threading
 import time
 from collections import deque
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 
 import numpy as np
@@ -274,8 +274,15 @@ class TIMRTracker:
         return trace, time.perf_counter() - t0
 
     # ------------------------------------------------------------------ API
-    def initialize(self, frame: np.ndarray, box: Box, index: int = 0) -> FrameTrace:
-        """Train fresh fc6-fc9 (and conv4-fc5) on the first frame (Algorithm 1, lines 1-3)."""
+    def initialize(
+        self, frame: np.ndarray, box: Box, index: int = 0, rejected: Sequence[Box] = ()
+    ) -> FrameTrace:
+        """Train fresh fc6-fc9 (and conv4-fc5) on the first frame (Algorithm 1, lines 1-3).
+
+        ``rejected`` (ours, issue 14): boxes on this frame that are known not to be the
+        target (an annotator's correction replaced them); with ``rejected_negatives``
+        each gives that many negatives around it, first among the first frame's negatives
+        (so the memories keep them)."""
         t_start = time.perf_counter()
         p = self.params
         img = as_rgb(frame)
@@ -288,7 +295,7 @@ class TIMRTracker:
         ff = _FrameFeatures(img, target, [])
         t0 = time.perf_counter()
         data = self._given_box_samples(
-            ff, target, p.init_transform_pool, p.init_positives, p.init_negatives
+            ff, target, p.init_transform_pool, p.init_positives, p.init_negatives, rejected
         )
         t_mem = time.perf_counter() - t0 - ff.seconds
         counts = (len(data.transform_features), len(data.positives), len(data.negatives))
@@ -341,7 +348,9 @@ class TIMRTracker:
         )
 
     def learn_keyframes(
-        self, keyframes: list[tuple[np.ndarray, Box]], iterations: int | None = None
+        self,
+        keyframes: Sequence[tuple[np.ndarray, Box] | tuple[np.ndarray, Box, Sequence[Box]]],
+        iterations: int | None = None,
     ) -> UpdateTrace | None:
         """Also learn from boxes given on other frames of the sequence (ours, issue 14: an
         annotator's keyframes); call after :meth:`initialize`, before tracking.
@@ -351,7 +360,9 @@ class TIMRTracker:
         ``init_memory_positives`` positives, ``init_memory_negatives`` negatives at
         ``init_negative_iou``), pushed into the long memory only (stamped with the current
         frame, so they age like the first frame's, and at full size: the boxes are given,
-        not estimated). Then conv4-fc9 train ``iterations`` (default ``update_iterations``)
+        not estimated); a third element, boxes on that frame known not to be the target,
+        adds ``rejected_negatives`` negatives around each (as :meth:`initialize`'s
+        ``rejected``). Then conv4-fc9 train ``iterations`` (default ``update_iterations``)
         on the long memory with the first frame's optimiser. -> that update's trace (reason
         ``first_frame``, memory ``long``), or None without keyframes (nothing changes, the
         random stream included)."""
@@ -364,7 +375,8 @@ class TIMRTracker:
         if self._pending is not None:
             self._apply_pending(self._frame_index)
         w, h = self._frame_size
-        for frame, box in keyframes:
+        for frame, box, *rest in keyframes:
+            rejected: Sequence[Box] = rest[0] if rest else ()
             img = as_rgb(frame)
             if img.shape[1] != w or img.shape[0] != h:
                 raise ValueError(
@@ -378,6 +390,7 @@ class TIMRTracker:
                 p.transform_batch,
                 p.init_memory_positives,
                 p.init_memory_negatives,
+                rejected,
             )
             given = FrameSamples(
                 index=self._frame_index,
@@ -407,12 +420,59 @@ class TIMRTracker:
             self._reference = _training_copy(self.net)
 
     def _given_box_samples(
-        self, ff: _FrameFeatures, target: np.ndarray, n_transform: int, n_pos: int, n_neg: int
+        self,
+        ff: _FrameFeatures,
+        target: np.ndarray,
+        n_transform: int,
+        n_pos: int,
+        n_neg: int,
+        rejected: Sequence[Box] = (),
     ) -> SampleSet:
         """First-frame samples around a box the user gave: transformation samples, MDNet
         positives and negatives (IoU <= ``init_negative_iou``), all read from one region at
-        the box's scale (negatives it does not cover are left out), and the share of
-        ``init_wide_negatives`` from a second, wider region."""
+        the box's scale (negatives it does not cover are left out), the share of
+        ``init_wide_negatives`` from a second, wider region, and in front of them the
+        negatives around ``rejected`` boxes (:meth:`_rejected_negatives`)."""
+        samples = self._near_and_wide_samples(ff, target, n_transform, n_pos, n_neg)
+        if not rejected or not self.params.rejected_negatives:
+            return samples
+        extra = self._rejected_negatives(ff, target, rejected)
+        if extra is None:
+            return samples
+        return dataclasses.replace(samples, negatives=torch.cat([extra, samples.negatives]))
+
+    def _rejected_negatives(
+        self, ff: _FrameFeatures, target: np.ndarray, rejected: Sequence[Box]
+    ) -> torch.Tensor | None:
+        """Features of negatives around boxes known not to be the target on this frame
+        (ours, issue 14: what an annotator's correction replaced): each box itself and
+        ``rejected_negatives - 1`` boxes overlapping it by IoU >= ``positive_iou``, all at
+        IoU <= ``negative_iou`` with ``target`` (a rejected box that overlaps the target
+        more is no negative and gives none), read from a region of their own; None when
+        none is left."""
+        p = self.params
+        w, h = self._frame_size
+        boxes = []
+        for r in rejected:
+            box = clip_cxcywh(r.to_array(), w, h)[0]
+            if iou_cxcywh(box[None], target[None])[0] > p.negative_iou:
+                continue  # near the target: no negative, and no draws
+            near = sampling.positive_samples(
+                self._rng, box, p.rejected_negatives - 1, p.positive_iou
+            )
+            boxes.append(np.vstack([box[None], near]))
+        if not boxes:
+            return None
+        cand = np.vstack(boxes)
+        cand = cand[iou_cxcywh(cand, target[None]) <= p.negative_iou]
+        region, fmaps = self._new_region(ff, cand, p.init_wide_region_px)
+        cand = cand[region.covers(cand, tolerance=0.5, cell_stride=p.cell_stride)]
+        return fmaps.sample(region.cell_grid(cand, p.cell_stride)) if len(cand) else None
+
+    def _near_and_wide_samples(
+        self, ff: _FrameFeatures, target: np.ndarray, n_transform: int, n_pos: int, n_neg: int
+    ) -> SampleSet:
+        """:meth:`_given_box_samples` without the rejected boxes."""
         p = self.params
         rng = self._rng
         t_samples, t_labels = sampling.transform_batch(rng, target, n_transform, p.mode, p.sigma)

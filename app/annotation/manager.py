@@ -60,7 +60,7 @@ from app.db import (
 )
 from app.deps import Services
 from app.errors import ApiError
-from app.runs_service import check_weights, queue_run
+from app.runs_service import check_weights, queue_run, rejected_box
 from app.storage import new_id
 from app.tracks import TrackEntry, merge_track
 from tracker_core.params import TrackerParams
@@ -390,7 +390,10 @@ def put_keyframe(
     with services.annotation.editing(video.id):
         wf = ensure_workflow(services, video)
         check_revision(wf, expected)
-        services.store.put_annotation(AnnotationRecord(video.id, frame, box, time.time()))
+        previous = {k.frame: k for k in services.store.list_annotations(video.id)}.get(frame)
+        shown = merged(services, video).boxes.get(frame)
+        rejected = rejected_box(None if shown is None else shown.box, box, previous)
+        services.store.put_annotation(AnnotationRecord(video.id, frame, box, time.time(), rejected))
         wf = _bump(services, wf)
         return wf, sync(services, video, wf)
 
@@ -415,7 +418,12 @@ def move_keyframe(
         new_box = keys[frame].box if box is None else box
         if target != frame:
             services.store.delete_annotation(video.id, frame)
-        services.store.put_annotation(AnnotationRecord(video.id, target, new_box, time.time()))
+            rejected = None  # what it rejected was on the frame it leaves
+        else:
+            rejected = rejected_box(None, new_box, keys[frame])
+        services.store.put_annotation(
+            AnnotationRecord(video.id, target, new_box, time.time(), rejected)
+        )
         wf = _bump(services, wf)
         return wf, sync(services, video, wf)
 

@@ -146,3 +146,86 @@ def test_rejects_misuse(seq):
     tracker = _tracker(seq)
     with pytest.raises(ValueError, match="keyframe size"):
         tracker.learn_keyframes([(seq.frames[5][:100], _box(seq, 5))])
+
+
+# --------------------------------------------------------------------------- rejected boxes
+# What an annotator's correction replaced (issue 14): a box on the given frame that is known
+# not to be the target, learnt as negatives of that frame.
+
+
+def _away(seq, i: int) -> Box:
+    """A box the size of the target's, two widths to its side (inside the frame)."""
+    b = _box(seq, i)
+    dx = 2 * b.w if b.cx + 2.5 * b.w < seq.frames[i].shape[1] else -2 * b.w
+    return Box(b.cx + dx, b.cy, b.w, b.h)
+
+
+def _first_negatives(tracker: TIMRTracker) -> torch.Tensor:
+    return tracker._memories.long.frames()[0].negatives
+
+
+def test_a_rejected_box_leads_the_first_frames_negatives(seq):
+    """The rejected box and boxes around it come first among the first frame's negatives,
+    so the memories keep them; the first of them is the rejected box's own features."""
+    p = PARAMS
+    plain = create_tracker("mt", None, 0, p).tracker
+    plain.initialize(seq.frames[0], _box(seq, 0))
+    taught = create_tracker("mt", None, 0, p).tracker
+    taught.initialize(seq.frames[0], _box(seq, 0), rejected=[_away(seq, 0)])
+    neg = _first_negatives(taught)
+    assert len(neg) == len(_first_negatives(plain)) == p.init_memory_negatives
+    _assert_leads(neg, _features_of(taught, seq.frames[0], _away(seq, 0)))
+    # the rejected box scores lower once learnt as a negative than without
+    plain_score = _target_scores(plain, seq.frames[0], _away(seq, 0))[0]
+    taught_score = _target_scores(taught, seq.frames[0], _away(seq, 0))[0]
+    assert taught_score < plain_score, (taught_score, plain_score)
+
+
+def _assert_leads(negatives: torch.Tensor, feats: torch.Tensor) -> None:
+    """The first negative is the rejected box (read from a region of its own, so its cells
+    are resampled a little differently from the tracker's own read of that box): the most
+    similar of all to ``feats``."""
+    cos = torch.nn.functional.cosine_similarity(
+        negatives.float().flatten(1), feats.flatten()[None], dim=1
+    )
+    assert int(cos.argmax()) == 0 and float(cos[0]) > 0.8, cos[:5]
+
+
+def _features_of(tracker: TIMRTracker, frame: np.ndarray, box: Box) -> torch.Tensor:
+    from tracker_core.patches import as_rgb
+    from tracker_core.tracker import _FrameFeatures
+
+    target = box.to_array()
+    ff = _FrameFeatures(as_rgb(frame), target, [])
+    return tracker._features(ff, target[None])[0]
+
+
+@pytest.mark.parametrize("case", ["near", "off"])
+def test_rejections_that_do_not_apply_change_nothing(seq, case):
+    """A rejected box overlapping the target (IoU > negative_iou) is no negative, and with
+    ``rejected_negatives`` 0 rejections are ignored: the tracker is bit for bit the one
+    without (its random stream included)."""
+    if case == "near":
+        params, b = PARAMS, _box(seq, 0)
+        rejected = Box(b.cx + 0.1 * b.w, b.cy, b.w, b.h)
+    else:
+        params, rejected = dataclasses.replace(PARAMS, rejected_negatives=0), _away(seq, 0)
+    a = create_tracker("mt", None, 0, params).tracker
+    a.initialize(seq.frames[0], _box(seq, 0))
+    b = create_tracker("mt", None, 0, params).tracker
+    b.initialize(seq.frames[0], _box(seq, 0), rejected=[rejected])
+    for x, y in zip(_online(a), _online(b), strict=True):
+        assert torch.equal(x, y)
+    for i in range(1, 4):
+        np.testing.assert_array_equal(a.track(seq.frames[i]).box, b.track(seq.frames[i]).box)
+
+
+def test_keyframes_carry_their_rejected_boxes(seq):
+    """A keyframe's third element: its frame's rejected boxes, first among its negatives."""
+    tracker = _tracker(seq)
+    tracker.learn_keyframes([(seq.frames[40], _box(seq, 40), [_away(seq, 40)])], iterations=2)
+    key = tracker._memories.long.frames()[1]
+    _assert_leads(key.negatives, _features_of(tracker, seq.frames[40], _away(seq, 40)))
+    plain = _tracker(seq)
+    plain.learn_keyframes([(seq.frames[40], _box(seq, 40))], iterations=2)
+    assert not torch.equal(key.negatives, plain._memories.long.frames()[1].negatives)
