@@ -58,11 +58,13 @@ def queue_run(
     direction: Direction = "forward",
     learn_keyframes: int = LEARN_KEYFRAMES,
     keyframes: tuple[tuple[int, XYWH], ...] | None = None,
+    rejected: tuple[tuple[int, XYWH], ...] | None = None,
 ) -> RunRecord:
     """Insert a queued run and hand it to the workers (on the event loop). ``tracker``
     (None: TIMR in ``mode``), ``direction`` and the keyframes a TIMR run learns from
-    (``keyframes``, or :func:`nearest_keyframes` up to ``learn_keyframes``) go to the run's
-    options row."""
+    (``keyframes``, or :func:`nearest_keyframes` up to ``learn_keyframes``) and the boxes
+    the keyframes on those frames and its start frame rejected (``rejected``, or those
+    stored with the annotations now) go to the run's options row."""
     if services.store.count_runs("queued") >= MAX_QUEUED:
         raise ApiError(429, f"{MAX_QUEUED} runs are already queued; wait or cancel some")
     run = RunRecord(
@@ -89,7 +91,7 @@ def queue_run(
     default: Tracker = "timr-st" if mode == "st" else "timr-mt"
     tracker = tracker or default
     keys: tuple[tuple[int, XYWH], ...] = ()
-    rejected: tuple[tuple[int, XYWH], ...] = ()
+    negatives: tuple[tuple[int, XYWH], ...] = ()
     if tracker != "csrt":  # the peers ignore both
         annotations = services.store.list_annotations(video.id)
         keys = (
@@ -98,13 +100,17 @@ def queue_run(
             else nearest_keyframes(annotations, start_frame, learn_keyframes)
         )
         frames = {start_frame, *(f for f, _ in keys)}
-        rejected = tuple(
-            (a.frame, a.rejected)
-            for a in annotations
-            if a.rejected is not None and a.frame in frames
+        negatives = (
+            rejected
+            if rejected is not None
+            else tuple(
+                (a.frame, a.rejected)
+                for a in annotations
+                if a.rejected is not None and a.frame in frames
+            )
         )
     services.store.put_run_options(
-        RunOptions(run.id, tracker, direction, learn_keyframes, keys, rejected)
+        RunOptions(run.id, tracker, direction, learn_keyframes, keys, negatives)
     )
     services.hub.open(run.id)
     services.runs.submit(run.id)

@@ -140,7 +140,7 @@ async def resume_run(run_id: RunId, services: ServicesDep) -> RunOut:
 @router.post("/{run_id}/rerun", status_code=201, response_model=RunOut, responses=_ERRORS)
 async def rerun(run_id: RunId, services: ServicesDep) -> RunOut:
     """A new run with the same video, start frame, box, mode, seed, weights, tracker,
-    direction and learnt keyframes."""
+    direction, learnt keyframes and rejected boxes."""
     run = require_run(services, run_id)
     video = require_video(services, run.video_id)
     options = services.store.get_run_options(run.id)
@@ -158,6 +158,7 @@ async def rerun(run_id: RunId, services: ServicesDep) -> RunOut:
         direction="forward" if options is None else options.direction,
         learn_keyframes=0 if options is None else options.learn_keyframes,
         keyframes=() if options is None else options.keyframes,  # the same ones
+        rejected=() if options is None else options.rejected,
     )
     return _out(services, new)
 

@@ -25,6 +25,7 @@ from app.media import (
     receive_upload,
     zip_groundtruth,
 )
+from app.runs_service import rejected_box
 from app.schemas import AnnotationIn, AnnotationOut, TrackOut, VideoOut
 from app.settings import SettingsDep
 from app.storage import ID_PATTERN, new_id
@@ -219,7 +220,9 @@ def put_annotation(video_id: VideoId, body: AnnotationIn, services: ServicesDep)
     video = require_video(services, video_id)
     check_frame(body.frame, video)
     box = check_box(body.box, video)
-    record = AnnotationRecord(video_id, body.frame, box, time.time())
+    previous = {a.frame: a for a in services.store.list_annotations(video_id)}.get(body.frame)
+    rejected = rejected_box(None, box, previous)  # keeps what a replaced keyframe rejected
+    record = AnnotationRecord(video_id, body.frame, box, time.time(), rejected)
     services.store.put_annotation(record)
     return AnnotationOut.from_record(record)
 

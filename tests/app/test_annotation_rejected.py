@@ -114,6 +114,12 @@ def test_a_run_correction_rejects_the_runs_box(tmp_path, clip):
         assert keys[10]["rejected"] == pytest.approx(shown)
         header = _header(client, fix.json()["id"])
         assert header["model"]["rejected"] == [{"frame": 10, "box": pytest.approx(shown)}]
+        # a re-run learns the same ones, even after the keyframe is gone
+        r = client.delete(f"/api/videos/{vid}/annotations/10")
+        assert r.status_code in (200, 204), r.text
+        again = client.post(f"/api/runs/{fix.json()['id']}/rerun").json()
+        assert wait_for(client, again["id"], {"done", "failed"}, 300)["status"] == "done"
+        assert _header(client, again["id"])["model"]["rejected"] == header["model"]["rejected"]
         # CSRT ignores rejections
         csrt = client.post(
             "/api/runs",
