@@ -23,6 +23,17 @@ def require_selection(s: Session) -> XYWH:
     return s.selection
 
 
+def rejection_note(s: Session, frame: int) -> str:
+    """What the notice after a keyframe edit adds when the keyframe rejected the box the
+    track showed there (``AnnotationRecord.rejected``); else ''."""
+    if s.video is None:
+        return ""
+    keys = {a.frame: a for a in s.services.store.list_annotations(s.video.id)}
+    if frame not in keys or keys[frame].rejected is None:
+        return ""
+    return "; the box shown there before is rejected: the new passes learn it as a negative"
+
+
 def start_run(s: Session) -> None:
     """'Start run from this frame' with the selected box and the panel's options."""
     if s.video is None:
@@ -56,7 +67,10 @@ def correct(s: Session) -> None:
 
     box = require_selection(s)
     run = s.host.call(api_correct, s.services, s.run.id, s.frame, box)
-    s.notify(f"keyframe stored on frame {s.frame}; run {run.id} continues from it")
+    s.notify(
+        f"keyframe stored on frame {s.frame}; run {run.id} continues from it"
+        + rejection_note(s, s.frame)
+    )
     s.refresh_runs(select=run.id)
 
 

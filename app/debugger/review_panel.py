@@ -10,7 +10,7 @@ from __future__ import annotations
 from typing import TYPE_CHECKING, Any
 
 from app.annotation import manager as m
-from app.debugger.control import require_selection
+from app.debugger.control import rejection_note, require_selection
 from app.errors import ApiError
 
 if TYPE_CHECKING:
@@ -40,7 +40,10 @@ class ReviewPanel:
             raise ApiError(422, "no video selected")
         box = require_selection(s)
         wf, new = s.host.call(m.put_keyframe, s.services, s.video, s.frame, box, None)
-        s.notify(f"keyframe on frame {s.frame}: {len(new)} segment(s) re-tracking")
+        s.notify(
+            f"keyframe on frame {s.frame}: {len(new)} segment(s) re-tracking"
+            + rejection_note(s, s.frame)
+        )
         self.refresh(force=True)
 
     def accept_here(self) -> None:

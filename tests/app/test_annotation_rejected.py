@@ -9,7 +9,7 @@ import sqlite3
 
 import pytest
 
-from app.db import AnnotationRecord, Store
+from app.db import AnnotationRecord, Store, VideoRecord
 from app.runs_service import REJECT_IOU, rejected_box
 from tests.app.helpers import HEIGHT, WIDTH, running_app, synthetic, upload, wait_for, wait_idle
 from tracker_core.synthetic import write_video
@@ -149,4 +149,22 @@ def test_an_old_database_gains_the_rejected_columns(tmp_path):
     ]
     options = store.get_run_options("r1")
     assert options is not None and options.rejected == ()
+    store.close()
+
+
+def test_the_debuggers_notice_says_when_a_keyframe_rejected_a_box(tmp_path):
+    from types import SimpleNamespace
+
+    from app.debugger.control import rejection_note
+
+    store = Store(tmp_path / "timr.db")
+    store.add_video(VideoRecord("v1", "v", "video", "v.mp4", 10, 25.0, 64, 48, 0, 1, None, 0.0))
+    store.put_annotation(
+        AnnotationRecord("v1", 3, (1.0, 2.0, 3.0, 4.0), 0.0, (50.0, 2.0, 3.0, 4.0))
+    )
+    store.put_annotation(AnnotationRecord("v1", 4, (1.0, 2.0, 3.0, 4.0), 0.0))
+    s = SimpleNamespace(video=SimpleNamespace(id="v1"), services=SimpleNamespace(store=store))
+    assert "rejected" in rejection_note(s, 3)  # type: ignore[arg-type]
+    assert rejection_note(s, 4) == rejection_note(s, 9) == ""  # type: ignore[arg-type]
+    assert rejection_note(SimpleNamespace(video=None), 3) == ""  # type: ignore[arg-type]
     store.close()
