@@ -12,6 +12,7 @@ import pytest
 from app.db import AnnotationRecord, Store, VideoRecord
 from app.runs_service import REJECT_IOU, rejected_box
 from tests.app.helpers import HEIGHT, WIDTH, running_app, synthetic, upload, wait_for, wait_idle
+from tests.app.test_annotation_keyframes import _gt, _header
 from tracker_core.synthetic import write_video
 
 N = 24
@@ -25,20 +26,12 @@ def clip(tmp_path_factory):
     return path.read_bytes(), seq.groundtruth
 
 
-def _gt(gt, f) -> list[float]:
-    return [round(float(v), 3) for v in gt[f]]
-
-
 def _far(box: list[float]) -> list[float]:
     """A box of the same size in the opposite corner of the frame from ``box``."""
     x, y, w, h = box
     nx = 1.0 if x + w / 2 > WIDTH / 2 else WIDTH - w - 1.0
     ny = 1.0 if y + h / 2 > HEIGHT / 2 else HEIGHT - h - 1.0
     return [nx, ny, w, h]
-
-
-def _header(client, run_id: str) -> dict:
-    return json.loads(client.get(f"/api/runs/{run_id}/trace").text.splitlines()[0])["header"]
 
 
 def test_what_a_keyframe_rejects():
