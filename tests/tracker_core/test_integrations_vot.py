@@ -41,9 +41,14 @@ REINIT = 4  # the client re-initialises here (as the toolkit does after a failur
 SEED = 3
 # TraX carries boxes as float32: the server's boxes differ from the in-process run's by
 # ~3e-5 px without box regression. The regression turns that into up to ~5e-3 px (at the
-# 1e-5 px scale its output moves ~40x its input, measured on data/train Dog1), still far
-# below the smallest divergence a different track shows (one refinement step, 3 % of the box).
+# 1e-5 px scale its output moves ~40x its input, measured on data/train Dog1) on the first
+# frame tracked after an initialisation, far below what any plumbing error (a frame out of
+# order, another image, a misread region) gives there. Later frames can flip one refinement
+# step (3 % of the box) on that difference: the tracker is chaotic (the round-14 weights
+# do within 3-7 frames on most seeds; the round-13 weights did not on seed 3), so there the
+# boxes are compared by overlap (TRAX_MIN_IOU).
 TRAX_ATOL = 1e-2
+TRAX_MIN_IOU = 0.9
 # The trunk in float32: with its stages 4-5 in bfloat16 (trunk_bfloat16, "auto" here) the
 # ~3e-5 px of a float32 box already flip bfloat16 roundings and grow to ~1 px in 8 frames,
 # and the comparison could no longer tell the plumbing's errors from that.
@@ -191,7 +196,7 @@ def test_trax_session_with_polygon_rectangle_reinit_and_memory_images(
     boxes = np.array([b for b, _ in replies])
     # TraX carries single-precision floats
     inits = {0: _polygon_bbox_sent(polygons[0]), REINIT: _sent(seq.groundtruth[REINIT])}
-    np.testing.assert_allclose(boxes, _reference(vot_sequence, inits), atol=TRAX_ATOL)
+    _assert_matches_reference(boxes, _reference(vot_sequence, inits), inits)
     np.testing.assert_allclose(boxes[0], seq.groundtruth[0], atol=1e-3)  # polygon's bbox
     np.testing.assert_allclose(boxes[REINIT], seq.groundtruth[REINIT], atol=1e-3)
     tracked = [p for i, (_, p) in enumerate(replies) if i not in (0, REINIT)]
@@ -199,6 +204,17 @@ def test_trax_session_with_polygon_rectangle_reinit_and_memory_images(
     assert all(0.0 <= float(p["confidence"]) <= 1.0 for _, p in replies)
     ious = [_iou(b, g) for b, g in zip(boxes, seq.groundtruth, strict=True)]
     assert np.mean(ious) > 0.5  # it tracked
+
+
+def _assert_matches_reference(
+    boxes: np.ndarray, reference: np.ndarray, inits: dict[int, np.ndarray]
+) -> None:
+    """The server's boxes against the in-process run's: to TRAX_ATOL on each initialisation
+    and the first frame tracked after it, by IoU >= TRAX_MIN_IOU on the others."""
+    exact = sorted({i for f in inits for i in (f, f + 1) if i < len(boxes)})
+    np.testing.assert_allclose(boxes[exact], reference[exact], atol=TRAX_ATOL)
+    ious = [_iou(b, r) for b, r in zip(boxes, reference, strict=True)]
+    assert min(ious) >= TRAX_MIN_IOU, ious
 
 
 def _iou(a: np.ndarray, b: np.ndarray) -> float:
@@ -256,8 +272,8 @@ def test_the_vot_toolkit_runs_the_readme_stanza(vot_sequence: Path, tmp_path: Pa
     xywh = np.array([[b.x, b.y, b.width, b.height] for b in boxes])
     polygons = np.loadtxt(vot_sequence / "groundtruth.txt", delimiter=",")
     # the stanza's seed (0), one initialisation
-    reference = _reference(vot_sequence, {0: _polygon_bbox_sent(polygons[0])}, seed=0)
-    np.testing.assert_allclose(xywh, reference, atol=TRAX_ATOL)
+    inits = {0: _polygon_bbox_sent(polygons[0])}
+    _assert_matches_reference(xywh, _reference(vot_sequence, inits, seed=0), inits)
 
 
 def test_region_conversion_and_params() -> None:
