@@ -602,6 +602,12 @@ class Store(AnnotationStoreMixin):
                 ),
             )
 
+    def get_annotation(self, video_id: str, frame: int) -> AnnotationRecord | None:
+        rows = self._query(
+            "SELECT * FROM annotations WHERE video_id = ? AND frame = ?", (video_id, frame)
+        )
+        return _annotation(rows[0]) if rows else None
+
     def list_annotations(self, video_id: str) -> list[AnnotationRecord]:
         sql = "SELECT * FROM annotations WHERE video_id = ? ORDER BY frame"
         rows = self._query(sql, (video_id,))

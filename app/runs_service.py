@@ -189,7 +189,7 @@ def correct(services: Services, run_id: str, frame: int, box: Sequence[float]) -
     check_frame(frame, video)
     checked = check_box(box, video)
     weights = check_weights(services, run.weights)
-    previous = {a.frame: a for a in services.store.list_annotations(video.id)}.get(frame)
+    previous = services.store.get_annotation(video.id, frame)
     shown = traced_boxes(services.data.trace_path(run.id)).get(frame)
     rejected = rejected_box(shown, checked, previous)
     keyframe = AnnotationRecord(video.id, frame, checked, time.time(), rejected)

@@ -390,7 +390,7 @@ def put_keyframe(
     with services.annotation.editing(video.id):
         wf = ensure_workflow(services, video)
         check_revision(wf, expected)
-        previous = {k.frame: k for k in services.store.list_annotations(video.id)}.get(frame)
+        previous = services.store.get_annotation(video.id, frame)
         shown = merged(services, video).boxes.get(frame)
         rejected = rejected_box(None if shown is None else shown.box, box, previous)
         services.store.put_annotation(AnnotationRecord(video.id, frame, box, time.time(), rejected))

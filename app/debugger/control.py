@@ -28,8 +28,8 @@ def rejection_note(s: Session, frame: int) -> str:
     track showed there (``AnnotationRecord.rejected``); else ''."""
     if s.video is None:
         return ""
-    keys = {a.frame: a for a in s.services.store.list_annotations(s.video.id)}
-    if frame not in keys or keys[frame].rejected is None:
+    keyframe = s.services.store.get_annotation(s.video.id, frame)
+    if keyframe is None or keyframe.rejected is None:
         return ""
     return "; the box shown there before is rejected: the new passes learn it as a negative"
 

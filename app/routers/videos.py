@@ -220,7 +220,7 @@ def put_annotation(video_id: VideoId, body: AnnotationIn, services: ServicesDep)
     video = require_video(services, video_id)
     check_frame(body.frame, video)
     box = check_box(body.box, video)
-    previous = {a.frame: a for a in services.store.list_annotations(video_id)}.get(body.frame)
+    previous = services.store.get_annotation(video_id, body.frame)
     rejected = rejected_box(None, box, previous)  # keeps what a replaced keyframe rejected
     record = AnnotationRecord(video_id, body.frame, box, time.time(), rejected)
     services.store.put_annotation(record)
