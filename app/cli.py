@@ -4,7 +4,7 @@
                [--seed S] [--max-frames N] --out DIR [--rrd FILE]
     timr eval --root DIR [--root DIR ...] [--trackers timr-mt,timr-st,csrt,kcf] [--seeds N]
               [--jobs N] [--ray ADDRESS|auto] [--max-frames N] [--weights FILE]
-              [--nano-dir DIR] [--protocol otb|vot|both] --out DIR
+              [--folds K] [--nano-dir DIR] [--protocol otb|vot|both] --out DIR
 
 SOURCE is a sequence folder (OTB, UAV123, TC-128, VOT layouts), a video file, or ``demo``
 (the built-in synthetic sequence). ``--box`` is in 0-based pixels (top-left x, y and size,
@@ -16,7 +16,8 @@ a Rerun recording of the run (the app's adapter, app.recording, imported only th
 ``eval`` benchmarks trackers (tracker_core.peers: timr-mt, timr-st, csrt, kcf, mil, nano)
 on every sequence under the roots (tracker_core.evaluation): per-run results in
 ``DIR/results/``, ``DIR/summary.json``, ``DIR/success.png``, ``DIR/precision.png``.
-Reruns skip the runs already done.
+Reruns skip the runs already done. ``--folds K`` cross-validates (tracker_core.folds):
+``--weights`` names each fold's checkpoint with ``{fold}``.
 """
 
 from __future__ import annotations
@@ -203,6 +204,7 @@ def cmd_eval(args: argparse.Namespace) -> int:
             protocol=args.protocol,
             max_frames=args.max_frames,
             weights=args.weights,
+            folds=args.folds,
             nano_dir=args.nano_dir,
             jobs=args.jobs,
             ray_address=args.ray,
@@ -257,6 +259,15 @@ def _add_eval(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
         type=Path,
         default=None,
         help="TIMR checkpoint (.pt), or 'random' (no offline training); default: shipped model",
+    )
+    ev.add_argument(
+        "--folds",
+        type=int,
+        default=None,
+        metavar="K",
+        help="cross-validate: --weights names each fold's checkpoint with {fold} "
+        "(e.g. 'cv/mt_f{fold}.pt', from `timr train --fold I/K`), and each sequence is "
+        "tracked with the weights of the fold that held it out",
     )
     ev.add_argument("--nano-dir", type=Path, default=None, help="NanoTrack ONNX files")
     ev.add_argument("--protocol", choices=tuple(PROTOCOLS), default="otb")

@@ -75,6 +75,7 @@ from tqdm import tqdm
 import tracker_core
 from tracker_core import datasets, metrics
 from tracker_core.datasets import find_sequences, read_otb_boxes, write_otb_boxes
+from tracker_core.folds import assign_folds, fold_weights
 from tracker_core.params import TrackerParams, resolve_precision
 from tracker_core.peers import SingleObjectTracker, make_peer, peer_spec
 
@@ -116,6 +117,10 @@ class EvalConfig:
     # another thread count (float sums in another order), so it is recorded in every result.
     threads: int | None = None
     progress: bool = True
+    # cross-validation: ``weights`` is a template with ``{fold}``, and each sequence is
+    # tracked with the weights of the fold (of ``folds``) that held it out
+    # (:mod:`tracker_core.folds`)
+    folds: int | None = None
 
     def __post_init__(self) -> None:
         if not self.roots:
@@ -134,6 +139,10 @@ class EvalConfig:
             raise ValueError("seeds and jobs must be at least 1")
         if self.threads is not None and self.threads < 1:
             raise ValueError("threads must be at least 1")
+        if self.folds is not None:
+            if self.folds < 2:
+                raise ValueError("folds must be at least 2")
+            fold_weights(str(self.weights or ""), 0)  # ValueError without {fold}
         if self.max_frames is not None and self.max_frames < 1:
             raise ValueError("max_frames must be at least 1")
         if self.vot_skip < 1 or self.vot_burnin < 0:
@@ -539,8 +548,24 @@ def discover(roots: Iterable[Path]) -> Dataset:
     return Dataset(sequences, where, tuple(skipped))
 
 
+def unit_weights(config: EvalConfig, data: Dataset) -> dict[str, str | None]:
+    """The checkpoint each sequence is tracked with (per fold with ``folds``)."""
+    if config.folds is None:
+        weights = str(config.weights) if config.weights else None
+        return dict.fromkeys(data.sequences, weights)
+    fold = assign_folds(data.sequences, config.folds)
+    per_name: dict[str, str | None] = {
+        name: fold_weights(str(config.weights), fold[name]) for name in data.sequences
+    }
+    missing = sorted({w for w in per_name.values() if w and not Path(w).is_file()})
+    if missing:
+        raise ValueError(f"fold checkpoints not found: {', '.join(missing)}")
+    return per_name
+
+
 def plan_units(config: EvalConfig, data: Dataset) -> list[WorkUnit]:
     """Every unit, the slowest first (TIMR, long sequences) so pools finish together."""
+    weights = unit_weights(config, data)
     units = [
         WorkUnit(
             tracker=tracker,
@@ -549,7 +574,7 @@ def plan_units(config: EvalConfig, data: Dataset) -> list[WorkUnit]:
             seed=seed,
             protocol=protocol,
             max_frames=config.max_frames,
-            weights=str(config.weights) if config.weights else None,
+            weights=weights[name],
             nano_dir=str(config.nano_dir) if config.nano_dir else None,
             vot_skip=config.vot_skip,
             timr_params=config.timr_params,
@@ -855,6 +880,8 @@ def _config_entry(
         "jobs": config.jobs,
         "ray": config.ray_address,
         "sequences": sorted(data.sequences),
+        "folds": config.folds,
+        "fold_of": assign_folds(data.sequences, config.folds) if config.folds else None,
         "unscored_sequences": unscored,
         "skipped_sequences": list(data.skipped),
         "versions": versions(),

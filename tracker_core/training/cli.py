@@ -62,11 +62,19 @@ def add_parser(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None
     tr.add_argument("--visits", type=int, default=d.visits, help="domain visits (2 steps each)")
     tr.add_argument("--validate-every", type=int, default=d.validate_every)
     tr.add_argument("--patience", type=int, default=d.patience)
-    tr.add_argument(
+    held = tr.add_mutually_exclusive_group()
+    held.add_argument(
         "--validation",
         type=_names,
         default=d.validation,
         help=f"held-out sequence names (default: {','.join(d.validation)}); '' for none",
+    )
+    held.add_argument(
+        "--fold",
+        default=None,
+        metavar="I/K",
+        help="cross-validation: hold out fold I of K of the data's videos (instead of "
+        "--validation; see `timr eval --folds`)",
     )
     tr.add_argument("--validation-frames", type=int, default=d.validation_frames)
     tr.add_argument("--frames-per-domain", type=int, default=d.frames_per_domain)
@@ -127,10 +135,23 @@ def cmd_soup(args: argparse.Namespace) -> int:
     return 0
 
 
+def _fold_validation(roots: list[Path], fold: str) -> tuple[str, ...]:
+    """The sequences ``--fold I/K`` holds out of the data roots."""
+    from tracker_core.datasets import find_sequences
+    from tracker_core.folds import held_out, parse_fold
+
+    index, count = parse_fold(fold)
+    names = [seq.name for root in roots for seq in find_sequences(root)]
+    return held_out(names, index, count)
+
+
 def cmd_train(args: argparse.Namespace) -> int:
     from tracker_core.training.loop import train
 
     try:
+        validation = args.validation
+        if args.fold is not None:
+            validation = _fold_validation(args.data, args.fold)
         config = TrainConfig(
             mode=args.mode,
             domains=args.domains,
@@ -139,7 +160,7 @@ def cmd_train(args: argparse.Namespace) -> int:
             visits=args.visits,
             validate_every=args.validate_every,
             patience=args.patience,
-            validation=args.validation,
+            validation=validation,
             validation_frames=args.validation_frames,
             frames_per_domain=args.frames_per_domain,
             synthetic_domains=args.synthetic,
