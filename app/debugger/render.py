@@ -3,9 +3,10 @@ overlays, the frame's text, the probability table and the confidence curve.
 
 Colours on the frame: cyan the run's final box, orange the selected iteration's input box
 and magenta its output box (thin grey: every step of the frame), green ground truth,
-yellow the compared run, white the box you dragged (the one a run or correction uses),
-re-detection candidates blue (low score) to red (high) with the chosen one in white; a
-recheck's candidates (``recheck_interval``) the same way by the reference model's score.
+yellow the compared run, white the box you dragged (the one a run or correction uses), red
+the box a keyframe on this frame rejected (``AnnotationRecord.rejected``), re-detection
+candidates blue (low score) to red (high) with the chosen one in white; a recheck's
+candidates (``recheck_interval``) the same way by the reference model's score.
 """
 
 from __future__ import annotations
@@ -39,6 +40,7 @@ GREEN = (40, 220, 60)
 YELLOW = (255, 230, 0)
 WHITE = (255, 255, 255)
 PINK = (255, 120, 190)
+RED = (255, 40, 40)
 
 
 def render(s: Session) -> None:
@@ -60,7 +62,10 @@ def render(s: Session) -> None:
         cmp_box = None if cmp_ft is None else cxcywh_to_xywh(cmp_ft.box)
         draw("compare", [] if cmp_box is None else [cmp_box], YELLOW, 2.0)
         draw("selection", [] if s.selection is None else [s.selection], WHITE, 1.0)
-        panel.frame_info.content = frame_text(s, ft, gt, cmp_ft, cmp_box)
+        keyframe = s.services.store.get_annotation(video.id, i)
+        rejected = None if keyframe is None else keyframe.rejected
+        draw("rejected", [] if rejected is None else [rejected], RED, 1.5)
+        panel.frame_info.content = frame_text(s, ft, gt, cmp_ft, cmp_box, rejected)
         move_curve_marker(s)
         # Written last: the page shows "frame N" once the whole update has arrived.
         shown = s.iteration_shown if ft is not None else None
@@ -144,7 +149,14 @@ def _draw_candidates(s: Session, candidates: Any, scores: Any, chosen: int) -> N
     draw("chosen", picked, WHITE, 3.0)  # type: ignore[arg-type]
 
 
-def frame_text(s: Session, ft: Any, gt: XYWH | None, cmp_ft: Any, cmp_box: XYWH | None) -> str:
+def frame_text(
+    s: Session,
+    ft: Any,
+    gt: XYWH | None,
+    cmp_ft: Any,
+    cmp_box: XYWH | None,
+    rejected: XYWH | None = None,
+) -> str:
     lines: list[str] = []
     if ft is None:
         lines.append("not traced by the selected run" if s.trace is not None else "")
@@ -192,6 +204,12 @@ def frame_text(s: Session, ft: Any, gt: XYWH | None, cmp_ft: Any, cmp_box: XYWH 
                 f"compared run: q={cmp_ft.confidence:.3f}, IoU between runs "
                 f"{iou_xywh(box, cmp_box):.2f}"
             )
+    if rejected is not None:
+        lines.append(
+            "rejected box (red) "
+            + ", ".join(f"{v:.1f}" for v in rejected)
+            + ": a keyframe replaced it here, and TIMR runs learn it as a negative"
+        )
     return "  \n".join(x for x in lines if x)
 
 

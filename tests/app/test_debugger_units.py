@@ -370,3 +370,12 @@ def test_a_search_with_more_candidates_than_drawn_shows_the_best_and_the_chosen_
     assert min(b[0] for b in shown) == pytest.approx(5 - 0.5)  # the chosen (cx 5 -> x 4.5)
     assert sorted(b[0] + 0.5 for b in shown)[1] == n - MAX_CANDIDATES_DRAWN
     assert drawn["chosen"] == [(4.5, -0.5, 1.0, 1.0)]
+
+
+def test_frame_text_names_a_rejected_box():
+    ft = crafted_frames()[2]
+    s = SimpleNamespace(trace=object(), iteration_shown=None)
+    assert "rejected" not in frame_text(s, ft, None, None, None)  # type: ignore[arg-type]
+    text = frame_text(s, ft, None, None, None, (50.0, 2.0, 3.5, 4.0))  # type: ignore[arg-type]
+    assert "rejected box (red) 50.0, 2.0, 3.5, 4.0" in text
+    assert "rejected box" in frame_text(s, None, None, None, None, (1.0, 2.0, 3.0, 4.0))  # type: ignore[arg-type]
