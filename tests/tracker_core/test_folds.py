@@ -13,7 +13,7 @@ from app.cli import main
 from tests.clips import easy_clip
 from tracker_core.datasets import write_otb_boxes
 from tracker_core.folds import assign_folds, fold_weights, held_out, parse_fold, video_of
-from tracker_core.models import SHIPPED_WEIGHTS, load_checkpoint
+from tracker_core.models import SHIPPED_WEIGHTS
 
 OTB_TRAIN = [
     "Biker", "Bird2", "Diving", "Dog1", "Football1", "Human3", "Jogging.1", "Jogging.2",
@@ -92,15 +92,24 @@ def root(tmp_path_factory: pytest.TempPathFactory) -> Path:
     return _write_root(tmp_path_factory.mktemp("data") / "train", ["A", "b", "C"], n_frames=6)
 
 
-def test_train_fold_holds_out_that_fold(root: Path, tmp_path: Path) -> None:
-    out = tmp_path / "f1.pt"
-    args = ["train", "--data", str(root), "--out", str(out), "--visits", "2"]
-    args += ["--validate-every", "2", "--validation-frames", "2", "--frames-per-domain", "2"]
-    args += ["--synthetic", "0", "--set", "init_iterations=3", "--set", "init_positives=50"]
-    assert main([*args, "--fold", "1/3"]) == 0
-    meta = load_checkpoint(out).meta
-    assert meta["validation_sequences"] == ["b"]  # A, b, C: case-folded order
-    assert sorted(meta["data"]) == ["A", "C"]
+def test_train_fold_holds_out_that_fold(
+    root: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    seen = []
+
+    def fake_train(
+        config, roots, out, **kw
+    ):  # the loop itself: tests/tracker_core/test_training.py
+        seen.append(config.validation)
+        return out
+
+    monkeypatch.setattr("tracker_core.training.loop.train", fake_train)
+    base = ["train", "--data", str(root), "--out", str(tmp_path / "f.pt")]
+    for fold, held in (("0/3", ("A",)), ("1/3", ("b",)), ("2/3", ("C",))):  # case-folded order
+        assert main([*base, "--fold", fold]) == 0
+        assert seen.pop() == held
+    assert main([*base, "--fold", "0/2"]) == 0
+    assert seen.pop() == ("A", "C")
 
 
 def test_train_fold_errors(root: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
