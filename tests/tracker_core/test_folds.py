@@ -6,12 +6,10 @@ import json
 import shutil
 from pathlib import Path
 
-import cv2
 import pytest
 
 from app.cli import main
-from tests.clips import easy_clip
-from tracker_core.datasets import write_otb_boxes
+from tests.tracker_core.test_training import _write_root
 from tracker_core.folds import assign_folds, fold_weights, held_out, parse_fold, video_of
 from tracker_core.models import SHIPPED_WEIGHTS
 
@@ -74,17 +72,6 @@ def test_fold_weights_fills_the_template():
 
 
 # --------------------------------------------------------------------------- commands
-
-
-def _write_root(root: Path, names: list[str], n_frames: int) -> Path:
-    for k, name in enumerate(names):
-        clip = easy_clip(n_frames, seed=20 + k)
-        folder = root / name / "img"
-        folder.mkdir(parents=True)
-        for i, frame in enumerate(clip.frames):
-            cv2.imwrite(str(folder / f"{i + 1:04d}.jpg"), cv2.cvtColor(frame, cv2.COLOR_RGB2BGR))
-        write_otb_boxes(root / name / "groundtruth_rect.txt", clip.groundtruth)
-    return root
 
 
 @pytest.fixture(scope="module")
