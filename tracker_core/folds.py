@@ -9,7 +9,8 @@ table scores a recipe on all the data, none of it trained on.
 The split is by **video**, not by target: the targets of one video (OTB's ``Jogging.1`` and
 ``Jogging.2``, :func:`video_of`) share frames, so they are held out together. Videos are
 sorted by name (case folded, then as written) and dealt round-robin, so the split depends
-only on the names and stays the same when other data is added elsewhere.
+only on the set of names: train and evaluate on the same roots (another video in them moves
+the videos after it to other folds).
 """
 
 from __future__ import annotations
