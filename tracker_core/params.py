@@ -36,6 +36,12 @@ class TrackerParams:
     # it started from (the proposals' estimate) and its score. False: the thesis, the box
     # the loop ended on.
     unconverged_fallback: bool = True
+    # ours (issue 12 round 16): with the fallback, the box the loop visited that scored
+    # highest (its start among them) instead of its start. data/train Human3 (fold model,
+    # seed 0, frame 17): the loop climbed from 0.06 to 0.98 on the walker in 6 steps,
+    # wandered on to 0.002 and fell back to its start at 0.06, so re-detection ran and
+    # chose a pole at 0.965 over the walker at 0.964.
+    unconverged_best: bool = False
     # --- confidence and re-detection (3.5.5)
     confidence_threshold: float = 0.5  # failure when q <= 0.5
     # ours (issue 12 round 8): an accepted frame's samples enter the memories only when its
@@ -58,6 +64,12 @@ class TrackerParams:
     # targets 0.629 +- 0.025 against 0.570 +- 0.033 without (ahead on every seed),
     # data/eval 0.568 +- 0.015 against 0.551 +- 0.013 (3 seeds, docs/results.md, round 5).
     candidate_size_anchor: float = 0.5
+    # ours (issue 12 round 16): a frame still lost after re-detection moves its box to the
+    # best-scored box it found (the refined box or a candidate) when that scores at least
+    # this; below it the box stays where the track was lost (py-MDNet). The frame still
+    # fails: nothing is remembered and the search keeps widening. Above
+    # ``confidence_threshold``: off.
+    lost_follow: float = 1.0
     # --- candidate proposals before refining (ours, issue 12; 0 = the thesis: refine from
     # the last box; 4 held-out data/train sequences, full length, random-head lite0
     # network, seed 0: AUC 0.501 without, 0.560 with 64, see docs/results.md). The
@@ -69,6 +81,12 @@ class TrackerParams:
     proposal_trans: float = 0.6  # as candidate_trans (py-MDNet): std 0.3 x mean(w, h)
     proposal_scale: float = 1.05
     proposal_top: int = 5
+    # ours (issue 12 round 16): the mean is of the best ``proposal_top`` among the proposals
+    # that overlap the best one by at least this IoU (0: the best ``proposal_top``, py-MDNet).
+    # A mean of two objects' candidates lies between them and scores neither (Human3 frame
+    # 17: four candidates on the walker at 0.82-0.90 and one on a pole beside him at 0.80
+    # averaged to a box scoring 0.06).
+    proposal_top_iou: float = 0.0
     # ours (issue 12 round 7): the proposals (or, without them, the refinement) start from
     # the last box moved by this share of the target's velocity (an average of the centre's
     # steps between consecutive accepted frames, ``motion_smoothing`` the newest step's
@@ -141,6 +159,12 @@ class TrackerParams:
     # the Confidence-Net scores everything ~0 and re-detection cannot recover; >1 updates
     # on the first failed frame of a streak and then once every this many.
     failure_update_gap: int = 1
+    # ours (issue 12 round 16): a failure update trains only if the short memory holds a
+    # frame the last failure update did not (failed frames store no samples, so a streak's
+    # later failures would retrain on the same data). Lost from frame 1 (data/train Skiing),
+    # each such update pushed the first frame's samples further and the target's score on
+    # the next frames, 0.18-0.48 at first, towards 0.
+    failure_update_fresh: bool = False
     # ours (issue 12 round 8): this share of every online update's batches (transformation
     # samples, positives, the negatives' pool) is drawn from the boxes that were given, not
     # estimated: the first frame's samples (and learn_keyframes' boxes), kept whole for the

@@ -141,6 +141,8 @@ class TIMRTracker:
         self._frame_index = -1
         self._trans = self.params.candidate_trans
         self._failure_streak = 0  # consecutive failed frames
+        # failure_update_fresh: the newest short-memory frame the last failure update saw
+        self._failure_trained_on: int | None = None
         # motion_prior: the target centre's velocity (px per frame) and the last accepted
         # centre it is measured from (None after a failed frame)
         self._velocity = np.zeros(2)
@@ -323,6 +325,7 @@ class TIMRTracker:
         t_regress = time.perf_counter() - t0 - (ff.seconds - feat_before)
         self._box = target
         self._failure_streak = 0
+        self._failure_trained_on = None
         self._velocity = np.zeros(2)
         self._last_centre = target[:2].copy()
         self._sizes.clear()  # a given box sets the size (the app's corrections re-initialise)
@@ -563,7 +566,7 @@ class TIMRTracker:
             best_conf = float(redetection.scores[redetection.chosen])
             if best_conf > conf:
                 box, conf = best, best_conf
-            if conf <= p.confidence_threshold:
+            if conf <= p.confidence_threshold and conf < p.lost_follow:
                 box = start  # still lost: keep the last estimate (py-MDNet)
             else:
                 self._trans = p.candidate_trans
@@ -597,7 +600,7 @@ class TIMRTracker:
         if failed:
             self._failure_streak += 1
             # the first failure frame of a streak, then one in ``failure_update_gap``
-            if (self._failure_streak - 1) % p.failure_update_gap == 0:
+            if (self._failure_streak - 1) % p.failure_update_gap == 0 and self._fresh_failure():
                 reason = "failure"
         elif index % p.update_interval == 0:
             reason = "periodic"
@@ -680,6 +683,9 @@ class TIMRTracker:
             box = new_box
             visited.append(box)
         if not stopped and p.unconverged_fallback:
+            if p.unconverged_best:
+                best = max(iterations, key=lambda it: it.confidence)
+                return iterations, best.box_in, best.confidence, True
             return iterations, start, iterations[0].confidence, True
         if not stopped:  # max_iter reached: score the box we ended on (line 11)
             _, q = self._score(self._features(ff, box))
@@ -806,7 +812,12 @@ class TIMRTracker:
         first = [around] if np.array_equal(around, last) else [around, last]
         cand = clip_cxcywh(np.vstack([*first, cand]), w, h)
         _, scores = self._score(self._features(ff, cand))
-        top = scores.topk(p.proposal_top).indices.numpy()
+        ranked = scores
+        if p.proposal_top_iou > 0:  # the best one's neighbours only
+            best = int(scores.argmax())
+            near = torch.from_numpy(iou_cxcywh(cand, cand[best : best + 1]) >= p.proposal_top_iou)
+            ranked = torch.where(near, scores, torch.full_like(scores, -1.0))
+        top = ranked.topk(min(p.proposal_top, int((ranked >= 0).sum()))).indices.numpy()
         mean = clip_cxcywh(cand[top].mean(axis=0, keepdims=True), w, h)
         # the mean's score is the refinement's first (same box, same map): track() fills it in
         return RedetectionTrace(
@@ -1057,6 +1068,18 @@ class TIMRTracker:
         )
         self._trans = min(self._trans * p.candidate_trans_growth, p.candidate_trans_limit)
         return trace
+
+    def _fresh_failure(self) -> bool:
+        """Whether a failure update may train now (``failure_update_fresh``: only on a short
+        memory that gained a frame since the last one); marks the memory trained if so."""
+        if not self.params.failure_update_fresh:
+            return True
+        frames = self._memories.short.frames()
+        newest = frames[-1].index if frames else None
+        if newest == self._failure_trained_on:
+            return False
+        self._failure_trained_on = newest
+        return True
 
     def _update(self, reason: UpdateReason, index: int) -> UpdateTrace | None:
         """Train on a memory now (-> its trace), or start that on the update thread (-> None).

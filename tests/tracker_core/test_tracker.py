@@ -115,6 +115,59 @@ def test_failure_triggers_redetection_with_256_candidates(easy):
     np.testing.assert_array_equal(ft.box, ft.start_box)  # lost: keep the last estimate
 
 
+def _noise(frame: np.ndarray, seed: int = 0) -> np.ndarray:
+    return np.random.default_rng(seed).integers(0, 256, frame.shape, dtype=np.uint8)
+
+
+@pytest.mark.parametrize("fresh", [False, True])
+def test_failure_updates_skip_an_unchanged_short_memory_when_fresh(easy, monkeypatch, fresh):
+    """Lost from the first frame on, every failure update would retrain on its samples:
+    ``failure_update_fresh`` trains once, then again only after a frame was remembered."""
+    params = dataclasses.replace(
+        FAST, init_iterations=3, update_lag=0, wide_redetect_every=0, failure_update_fresh=fresh
+    )
+    tracker = create_tracker("mt", None, 0, params).tracker
+    tracker.initialize(easy.frames[0], Box.from_xywh(*easy.groundtruth[0]))
+    lost = [tracker.track(_noise(easy.frames[0], i), i) for i in (1, 2, 3)]
+    assert all(f.failed for f in lost)
+    reasons = [f.update.reason if f.update else None for f in lost]
+    assert reasons == (["failure", None, None] if fresh else ["failure"] * 3)
+    refine = tracker._refine
+
+    def confident(ff, start):
+        iterations, box, _, unconverged = refine(ff, start)
+        return iterations, box, 0.9, unconverged
+
+    monkeypatch.setattr(tracker, "_refine", confident)
+    remembered = tracker.track(easy.frames[4], 4)
+    assert not remembered.failed and tracker._memories.short.frames()[-1].index == 4
+    monkeypatch.setattr(tracker, "_refine", refine)
+    again = tracker.track(_noise(easy.frames[0], 5), 5)
+    assert again.failed and again.update is not None and again.update.reason == "failure"
+
+
+@pytest.mark.parametrize("follow", [0.0, 1.0])
+def test_a_lost_frame_moves_to_its_best_scored_box_with_lost_follow(easy, monkeypatch, follow):
+    params = dataclasses.replace(FAST, init_iterations=3, update_lag=0, lost_follow=follow)
+    tracker = create_tracker("mt", None, 0, params).tracker
+    tracker.initialize(easy.frames[0], Box.from_xywh(*easy.groundtruth[0]))
+    refine = tracker._refine
+
+    def hopeless(ff, start):  # the refinement scores 0: re-detection's best beats it
+        iterations, _, _, unconverged = refine(ff, start)
+        return iterations, start, 0.0, unconverged
+
+    monkeypatch.setattr(tracker, "_refine", hopeless)
+    ft = tracker.track(_noise(easy.frames[0]), 1)
+    assert ft.failed and ft.redetection is not None
+    if follow > params.confidence_threshold:  # off: the box stays where it was lost
+        np.testing.assert_array_equal(ft.box, ft.start_box)
+    else:
+        np.testing.assert_array_equal(ft.box, ft.redetection.candidates[ft.redetection.chosen])
+        assert ft.confidence == pytest.approx(float(ft.redetection.scores.max()))
+    np.testing.assert_array_equal(tracker.box.to_array(), ft.box)  # the next frame starts here
+
+
 def test_st_mode_uses_eleven_actions(runs):
     for f in runs["st"][1:]:
         for it in f.iterations:
@@ -350,6 +403,23 @@ def test_proposals_are_scored_and_the_refinement_starts_from_their_best(easy):
     np.testing.assert_array_equal(back.proposals.scores, frames[1].proposals.scores)
 
 
+def test_proposal_top_iou_averages_the_best_ones_neighbours_only(easy):
+    short = make_sequence(dataclasses.replace(EASY, n_frames=4))
+    params = dataclasses.replace(FAST, proposals=32, proposal_top=5, proposal_trans=2.0)
+    _, plain = _run_with(short, params)
+    _, near = _run_with(short, dataclasses.replace(params, proposal_top_iou=0.5))
+    for ft in near[1:]:
+        prop = ft.proposals
+        n = len(prop.candidates) - 1
+        best = int(np.argmax(prop.scores[:n]))
+        close = iou_cxcywh(prop.candidates[:n], prop.candidates[best : best + 1]) >= 0.5
+        order = [i for i in np.argsort(-prop.scores[:n]) if close[i]][:5]
+        np.testing.assert_allclose(prop.candidates[n], prop.candidates[order].mean(0), atol=1e-9)
+    # a wide spread puts far boxes among the plain top five: the filter changes the start
+    # (frame 1 draws the same proposals in both runs)
+    assert not np.allclose(plain[1].proposals.candidates[-1], near[1].proposals.candidates[-1])
+
+
 @pytest.mark.parametrize("backbone, lag", [("vggm", 0), ("lite0", 0), ("lite0", 2)])
 def test_same_seed_and_threads_give_identical_boxes(easy, backbone, lag):
     """Reproducibility as results record it: seed + thread count (+ weights, params), with
@@ -470,6 +540,38 @@ def test_unconverged_loop_keeps_its_start_box(easy, monkeypatch):
         else:
             assert ft.next_start[2] < start[2] * 0.9  # the thesis: six 3 % shrinks
         assert type(ft).from_json(ft.to_json()).unconverged == fallback
+
+
+def test_an_unconverged_loop_keeps_its_best_box_with_unconverged_best(easy, monkeypatch):
+    """The loop climbs to 0.9 on its third box and then wanders: that box, not the start."""
+    import torch
+
+    params = dataclasses.replace(FAST, unconverged_best=True, proposals=8, max_iter=6)
+    tracker = create_tracker("mt", None, 0, params).tracker
+    tracker.initialize(easy.frames[0], Box.from_xywh(*easy.groundtruth[0]))
+    score = tracker._score
+    path = iter([0.3, 0.6, 0.9, 0.7, 0.4, 0.2])  # the loop's boxes, one at a time
+
+    def wandering(feats, net=None, score=score):
+        probs, conf = score(feats, net)
+        forced = torch.zeros_like(probs)
+        forced[:, 0, 0] = forced[:, 1, 2] = forced[:, 2, 2] = 1.0  # always "left"
+        if len(feats) == 1:
+            conf = torch.full_like(conf, next(path, 1.0))
+        return forced, conf
+
+    monkeypatch.setattr(tracker, "_score", wandering)
+    ft = tracker.track(easy.frames[1], 1)
+    assert ft.unconverged and [round(it.confidence, 1) for it in ft.iterations] == [
+        0.3,
+        0.6,
+        0.9,
+        0.7,
+        0.4,
+        0.2,
+    ]
+    assert not ft.failed and ft.redetection is None
+    np.testing.assert_array_equal(ft.next_start, ft.iterations[2].box_in)
 
 
 def test_lag_must_not_be_negative():
