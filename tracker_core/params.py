@@ -64,6 +64,12 @@ class TrackerParams:
     # targets 0.629 +- 0.025 against 0.570 +- 0.033 without (ahead on every seed),
     # data/eval 0.568 +- 0.015 against 0.551 +- 0.013 (3 seeds, docs/results.md, round 5).
     candidate_size_anchor: float = 0.5
+    # ours (issue 12 round 16): re-detection chooses among its best ``candidate_vote``
+    # candidates the one whose neighbours among them (IoU >= 0.5, itself included) score
+    # most in sum, instead of the single best (0: the best). Two objects' candidates can
+    # tie (Human3 frame 17: a pole at 0.965, the walker at 0.964) while the target's
+    # neighbourhood holds more of the high scores (five of the best eight against three).
+    candidate_vote: int = 0
     # ours (issue 12 round 16): a frame still lost after re-detection moves its box to the
     # best-scored box it found (the refined box or a candidate) when that scores at least
     # this; below it the box stays where the track was lost (py-MDNet). The frame still

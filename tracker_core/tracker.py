@@ -1063,7 +1063,7 @@ class TIMRTracker:
         trace = RedetectionTrace(
             candidates=cand,
             scores=scores.numpy().astype(np.float32),
-            chosen=int(scores.argmax()),
+            chosen=_voted(cand, scores.numpy(), p.candidate_vote),
             search_scale=self._trans,
         )
         self._trans = min(self._trans * p.candidate_trans_growth, p.candidate_trans_limit)
@@ -1216,6 +1216,16 @@ class TIMRTracker:
         given = rng.choice(anchored, k_a, replace=replace or anchored < k_a)
         others = anchored + rng.choice(rest, k - k_a, replace=replace or rest < k - k_a)
         return torch.from_numpy(np.concatenate([given, others]))
+
+
+def _voted(boxes: np.ndarray, scores: np.ndarray, k: int) -> int:
+    """Index of the box among the ``k`` best whose neighbours among them (IoU >= 0.5, itself
+    included) have the highest summed score; the best box for ``k`` <= 1."""
+    if k <= 1:
+        return int(scores.argmax())
+    top = np.argsort(-scores, kind="stable")[:k]
+    near = np.stack([iou_cxcywh(boxes[top], boxes[i : i + 1]) >= 0.5 for i in top])
+    return int(top[(near * scores[top]).sum(axis=1).argmax()])
 
 
 def _revisits(box: np.ndarray, visited: list[np.ndarray], sigma: float) -> bool:

@@ -14,7 +14,7 @@ from tracker_core.network import ModelConfig, TIMRNet
 from tracker_core.params import TrackerParams
 from tracker_core.runner import create_tracker, track_sequence
 from tracker_core.synthetic import SyntheticConfig, make_sequence
-from tracker_core.tracker import TIMRTracker
+from tracker_core.tracker import TIMRTracker, _voted
 
 # A moving, scaling target without occluder or blur: what an online-adapted tracker with a
 # random backbone must follow. Fast params keep the test short; the algorithm is unchanged.
@@ -166,6 +166,21 @@ def test_a_lost_frame_moves_to_its_best_scored_box_with_lost_follow(easy, monkey
         np.testing.assert_array_equal(ft.box, ft.redetection.candidates[ft.redetection.chosen])
         assert ft.confidence == pytest.approx(float(ft.redetection.scores.max()))
     np.testing.assert_array_equal(tracker.box.to_array(), ft.box)  # the next frame starts here
+
+
+def test_candidate_vote_prefers_the_neighbourhood_with_more_high_scores():
+    """Human3 frame 17's best eight re-detection candidates: a pole at 0.965 and 0.939, the
+    walker at 0.964 and four more; the single best is the pole, the vote the walker."""
+    boxes = np.array(
+        [[306, 321, 39, 73], [279, 322, 37, 69], [279, 318, 39, 73], [309, 325, 38, 72],
+         [279, 323, 38, 72], [278, 319, 39, 72], [279, 326, 38, 70], [306, 328, 37, 70]],
+        dtype=float,
+    )  # fmt: skip
+    scores = np.array([0.965, 0.964, 0.95, 0.939, 0.927, 0.921, 0.878, 0.858])
+    assert _voted(boxes, scores, 0) == _voted(boxes, scores, 1) == 0
+    assert _voted(boxes, scores, 8) == 1  # the walker's best box
+    assert _voted(boxes, scores, 2) == 0  # two boxes, apart: each its own vote
+    assert _voted(boxes[:1], scores[:1], 8) == 0
 
 
 def test_st_mode_uses_eleven_actions(runs):
