@@ -5,6 +5,7 @@
     timr eval --root DIR [--root DIR ...] [--trackers timr-mt,timr-st,csrt,kcf] [--seeds N]
               [--jobs N] [--ray ADDRESS|auto] [--max-frames N] [--weights FILE]
               [--folds K] [--nano-dir DIR] [--protocol otb|vot|both] --out DIR
+    timr compare A B [--tracker NAME] [--tracker-b NAME] [--seeds 0,1,2] [--flip AUC]
 
 SOURCE is a sequence folder (OTB, UAV123, TC-128, VOT layouts), a video file, or ``demo``
 (the built-in synthetic sequence). ``--box`` is in 0-based pixels (top-left x, y and size,
@@ -18,6 +19,10 @@ on every sequence under the roots (tracker_core.evaluation): per-run results in
 ``DIR/results/``, ``DIR/summary.json``, ``DIR/success.png``, ``DIR/precision.png``.
 Reruns skip the runs already done. ``--folds K`` cross-validates (tracker_core.folds):
 ``--weights`` names each fold's checkpoint with ``{fold}``.
+
+``compare`` pairs two ``eval`` results (their ``--out`` folders or summary.json files) run
+by run (tracker_core.compare): per-sequence and per-seed differences, a bootstrap interval
+of the mean difference, and the runs that flipped.
 """
 
 from __future__ import annotations
@@ -37,6 +42,7 @@ import torch
 from tqdm import tqdm
 
 from tracker_core.boxes import Box, iou_cxcywh, xywh_to_cxcywh
+from tracker_core.compare import FLIP_AUC, CompareError, compare, format_comparison, load_summary
 from tracker_core.datasets import Sequence, SequenceError, load_sequences, write_otb_boxes
 from tracker_core.evaluation import PROTOCOLS, EvalConfig, format_table, run_evaluation
 from tracker_core.params import TrackerParams, add_variant_arguments, with_overrides
@@ -279,6 +285,48 @@ def _add_eval(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     ev.set_defaults(func=cmd_eval)
 
 
+def parse_seeds(text: str) -> tuple[int, ...]:
+    try:
+        seeds = tuple(int(v) for v in text.split(",") if v.strip())
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"--seeds wants integers like 0,1,2: {text!r}") from None
+    if not seeds:
+        raise argparse.ArgumentTypeError("--seeds names no seed")
+    return seeds
+
+
+def cmd_compare(args: argparse.Namespace) -> int:
+    try:
+        result = compare(
+            load_summary(args.a),
+            load_summary(args.b),
+            args.tracker,
+            args.tracker_b or args.tracker,
+            args.seeds,
+            args.flip,
+        )
+    except CompareError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+    print(format_comparison(result, str(args.a), str(args.b)))
+    return 0
+
+
+def _add_compare(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
+    cp = sub.add_parser("compare", help="pair two `timr eval` results run by run: is B ahead?")
+    cp.add_argument("a", type=Path, help="`timr eval --out` folder (or its summary.json)")
+    cp.add_argument("b", type=Path, help="the other one")
+    cp.add_argument(
+        "--tracker", default=None, help="tracker to compare (needed if A holds several)"
+    )
+    cp.add_argument("--tracker-b", default=None, help="B's tracker, if not the same as A's")
+    cp.add_argument("--seeds", type=parse_seeds, default=None, help="only these seeds (e.g. 3,4,5)")
+    cp.add_argument(
+        "--flip", type=float, default=FLIP_AUC, help=f"AUC change counted as a flip ({FLIP_AUC})"
+    )
+    cp.set_defaults(func=cmd_compare)
+
+
 def serve(argv: Seq[str]) -> int:
     """`timr serve ...`: the web layer lives in `app`, imported only here."""
     from app.server import main as serve_main
@@ -319,6 +367,7 @@ def build_parser() -> argparse.ArgumentParser:
     add_variant_arguments(track, "torch threads (recorded in the trace; default: torch's)")
     track.set_defaults(func=cmd_track)
     _add_eval(sub)
+    _add_compare(sub)
     add_train_parser(sub)
     add_soup_parser(sub)
     from tracker_core.layerdrop.cli import add_parser as add_fasttrain

@@ -36,12 +36,6 @@ class TrackerParams:
     # it started from (the proposals' estimate) and its score. False: the thesis, the box
     # the loop ended on.
     unconverged_fallback: bool = True
-    # ours (issue 12 round 16): with the fallback, the box the loop visited that scored
-    # highest (its start among them) instead of its start. data/train Human3 (fold model,
-    # seed 0, frame 17): the loop climbed from 0.06 to 0.98 on the walker in 6 steps,
-    # wandered on to 0.002 and fell back to its start at 0.06, so re-detection ran and
-    # chose a pole at 0.965 over the walker at 0.964.
-    unconverged_best: bool = False
     # --- confidence and re-detection (3.5.5)
     confidence_threshold: float = 0.5  # failure when q <= 0.5
     # ours (issue 12 round 8): an accepted frame's samples enter the memories only when its
@@ -64,17 +58,12 @@ class TrackerParams:
     # targets 0.629 +- 0.025 against 0.570 +- 0.033 without (ahead on every seed),
     # data/eval 0.568 +- 0.015 against 0.551 +- 0.013 (3 seeds, docs/results.md, round 5).
     candidate_size_anchor: float = 0.5
-    # ours (issue 12 round 16): re-detection chooses among its best ``candidate_vote``
-    # candidates the one whose neighbours among them (IoU >= 0.5, itself included) score
-    # most in sum, instead of the single best (0: the best). Two objects' candidates can
-    # tie (Human3 frame 17: a pole at 0.965, the walker at 0.964) while the target's
-    # neighbourhood holds more of the high scores (five of the best eight against three).
-    candidate_vote: int = 0
     # ours (issue 12 round 16): a frame still lost after re-detection moves its box to the
     # best-scored box it found (the refined box or a candidate) when that scores at least
     # this; below it the box stays where the track was lost (py-MDNet). The frame still
-    # fails: nothing is remembered and the search keeps widening. Above
-    # ``confidence_threshold``: off.
+    # fails (nothing is remembered, the velocity is forgotten), and the next re-detection
+    # searches around the new box at ``candidate_trans`` again, as after a found target.
+    # Above ``confidence_threshold``: off.
     lost_follow: float = 1.0
     # --- candidate proposals before refining (ours, issue 12; 0 = the thesis: refine from
     # the last box; 4 held-out data/train sequences, full length, random-head lite0
@@ -87,12 +76,6 @@ class TrackerParams:
     proposal_trans: float = 0.6  # as candidate_trans (py-MDNet): std 0.3 x mean(w, h)
     proposal_scale: float = 1.05
     proposal_top: int = 5
-    # ours (issue 12 round 16): the mean is of the best ``proposal_top`` among the proposals
-    # that overlap the best one by at least this IoU (0: the best ``proposal_top``, py-MDNet).
-    # A mean of two objects' candidates lies between them and scores neither (Human3 frame
-    # 17: four candidates on the walker at 0.82-0.90 and one on a pole beside him at 0.80
-    # averaged to a box scoring 0.06).
-    proposal_top_iou: float = 0.0
     # ours (issue 12 round 7): the proposals (or, without them, the refinement) start from
     # the last box moved by this share of the target's velocity (an average of the centre's
     # steps between consecutive accepted frames, ``motion_smoothing`` the newest step's

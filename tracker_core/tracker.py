@@ -683,9 +683,6 @@ class TIMRTracker:
             box = new_box
             visited.append(box)
         if not stopped and p.unconverged_fallback:
-            if p.unconverged_best:
-                best = max(iterations, key=lambda it: it.confidence)
-                return iterations, best.box_in, best.confidence, True
             return iterations, start, iterations[0].confidence, True
         if not stopped:  # max_iter reached: score the box we ended on (line 11)
             _, q = self._score(self._features(ff, box))
@@ -812,12 +809,7 @@ class TIMRTracker:
         first = [around] if np.array_equal(around, last) else [around, last]
         cand = clip_cxcywh(np.vstack([*first, cand]), w, h)
         _, scores = self._score(self._features(ff, cand))
-        ranked = scores
-        if p.proposal_top_iou > 0:  # the best one's neighbours only
-            best = int(scores.argmax())
-            near = torch.from_numpy(iou_cxcywh(cand, cand[best : best + 1]) >= p.proposal_top_iou)
-            ranked = torch.where(near, scores, torch.full_like(scores, -1.0))
-        top = ranked.topk(min(p.proposal_top, int((ranked >= 0).sum()))).indices.numpy()
+        top = scores.topk(p.proposal_top).indices.numpy()
         mean = clip_cxcywh(cand[top].mean(axis=0, keepdims=True), w, h)
         # the mean's score is the refinement's first (same box, same map): track() fills it in
         return RedetectionTrace(
@@ -1063,7 +1055,7 @@ class TIMRTracker:
         trace = RedetectionTrace(
             candidates=cand,
             scores=scores.numpy().astype(np.float32),
-            chosen=_voted(cand, scores.numpy(), p.candidate_vote),
+            chosen=int(scores.argmax()),
             search_scale=self._trans,
         )
         self._trans = min(self._trans * p.candidate_trans_growth, p.candidate_trans_limit)
@@ -1216,16 +1208,6 @@ class TIMRTracker:
         given = rng.choice(anchored, k_a, replace=replace or anchored < k_a)
         others = anchored + rng.choice(rest, k - k_a, replace=replace or rest < k - k_a)
         return torch.from_numpy(np.concatenate([given, others]))
-
-
-def _voted(boxes: np.ndarray, scores: np.ndarray, k: int) -> int:
-    """Index of the box among the ``k`` best whose neighbours among them (IoU >= 0.5, itself
-    included) have the highest summed score; the best box for ``k`` <= 1."""
-    if k <= 1:
-        return int(scores.argmax())
-    top = np.argsort(-scores, kind="stable")[:k]
-    near = np.stack([iou_cxcywh(boxes[top], boxes[i : i + 1]) >= 0.5 for i in top])
-    return int(top[(near * scores[top]).sum(axis=1).argmax()])
 
 
 def _revisits(box: np.ndarray, visited: list[np.ndarray], sigma: float) -> bool:

@@ -14,7 +14,7 @@ from tracker_core.network import ModelConfig, TIMRNet
 from tracker_core.params import TrackerParams
 from tracker_core.runner import create_tracker, track_sequence
 from tracker_core.synthetic import SyntheticConfig, make_sequence
-from tracker_core.tracker import TIMRTracker, _voted
+from tracker_core.tracker import TIMRTracker
 
 # A moving, scaling target without occluder or blur: what an online-adapted tracker with a
 # random backbone must follow. Fast params keep the test short; the algorithm is unchanged.
@@ -160,27 +160,15 @@ def test_a_lost_frame_moves_to_its_best_scored_box_with_lost_follow(easy, monkey
     monkeypatch.setattr(tracker, "_refine", hopeless)
     ft = tracker.track(_noise(easy.frames[0]), 1)
     assert ft.failed and ft.redetection is not None
-    if follow > params.confidence_threshold:  # off: the box stays where it was lost
+    if follow > params.confidence_threshold:  # off: the box stays where it was lost ...
         np.testing.assert_array_equal(ft.box, ft.start_box)
-    else:
+        widened = params.candidate_trans * params.candidate_trans_growth
+        assert tracker._trans == pytest.approx(widened)  # ... and the search widens
+    else:  # the next search starts around the new box, at the usual width
         np.testing.assert_array_equal(ft.box, ft.redetection.candidates[ft.redetection.chosen])
         assert ft.confidence == pytest.approx(float(ft.redetection.scores.max()))
+        assert tracker._trans == params.candidate_trans
     np.testing.assert_array_equal(tracker.box.to_array(), ft.box)  # the next frame starts here
-
-
-def test_candidate_vote_prefers_the_neighbourhood_with_more_high_scores():
-    """Human3 frame 17's best eight re-detection candidates: a pole at 0.965 and 0.939, the
-    walker at 0.964 and four more; the single best is the pole, the vote the walker."""
-    boxes = np.array(
-        [[306, 321, 39, 73], [279, 322, 37, 69], [279, 318, 39, 73], [309, 325, 38, 72],
-         [279, 323, 38, 72], [278, 319, 39, 72], [279, 326, 38, 70], [306, 328, 37, 70]],
-        dtype=float,
-    )  # fmt: skip
-    scores = np.array([0.965, 0.964, 0.95, 0.939, 0.927, 0.921, 0.878, 0.858])
-    assert _voted(boxes, scores, 0) == _voted(boxes, scores, 1) == 0
-    assert _voted(boxes, scores, 8) == 1  # the walker's best box
-    assert _voted(boxes, scores, 2) == 0  # two boxes, apart: each its own vote
-    assert _voted(boxes[:1], scores[:1], 8) == 0
 
 
 def test_st_mode_uses_eleven_actions(runs):
@@ -418,23 +406,6 @@ def test_proposals_are_scored_and_the_refinement_starts_from_their_best(easy):
     np.testing.assert_array_equal(back.proposals.scores, frames[1].proposals.scores)
 
 
-def test_proposal_top_iou_averages_the_best_ones_neighbours_only(easy):
-    short = make_sequence(dataclasses.replace(EASY, n_frames=4))
-    params = dataclasses.replace(FAST, proposals=32, proposal_top=5, proposal_trans=2.0)
-    _, plain = _run_with(short, params)
-    _, near = _run_with(short, dataclasses.replace(params, proposal_top_iou=0.5))
-    for ft in near[1:]:
-        prop = ft.proposals
-        n = len(prop.candidates) - 1
-        best = int(np.argmax(prop.scores[:n]))
-        close = iou_cxcywh(prop.candidates[:n], prop.candidates[best : best + 1]) >= 0.5
-        order = [i for i in np.argsort(-prop.scores[:n]) if close[i]][:5]
-        np.testing.assert_allclose(prop.candidates[n], prop.candidates[order].mean(0), atol=1e-9)
-    # a wide spread puts far boxes among the plain top five: the filter changes the start
-    # (frame 1 draws the same proposals in both runs)
-    assert not np.allclose(plain[1].proposals.candidates[-1], near[1].proposals.candidates[-1])
-
-
 @pytest.mark.parametrize("backbone, lag", [("vggm", 0), ("lite0", 0), ("lite0", 2)])
 def test_same_seed_and_threads_give_identical_boxes(easy, backbone, lag):
     """Reproducibility as results record it: seed + thread count (+ weights, params), with
@@ -555,38 +526,6 @@ def test_unconverged_loop_keeps_its_start_box(easy, monkeypatch):
         else:
             assert ft.next_start[2] < start[2] * 0.9  # the thesis: six 3 % shrinks
         assert type(ft).from_json(ft.to_json()).unconverged == fallback
-
-
-def test_an_unconverged_loop_keeps_its_best_box_with_unconverged_best(easy, monkeypatch):
-    """The loop climbs to 0.9 on its third box and then wanders: that box, not the start."""
-    import torch
-
-    params = dataclasses.replace(FAST, unconverged_best=True, proposals=8, max_iter=6)
-    tracker = create_tracker("mt", None, 0, params).tracker
-    tracker.initialize(easy.frames[0], Box.from_xywh(*easy.groundtruth[0]))
-    score = tracker._score
-    path = iter([0.3, 0.6, 0.9, 0.7, 0.4, 0.2])  # the loop's boxes, one at a time
-
-    def wandering(feats, net=None, score=score):
-        probs, conf = score(feats, net)
-        forced = torch.zeros_like(probs)
-        forced[:, 0, 0] = forced[:, 1, 2] = forced[:, 2, 2] = 1.0  # always "left"
-        if len(feats) == 1:
-            conf = torch.full_like(conf, next(path, 1.0))
-        return forced, conf
-
-    monkeypatch.setattr(tracker, "_score", wandering)
-    ft = tracker.track(easy.frames[1], 1)
-    assert ft.unconverged and [round(it.confidence, 1) for it in ft.iterations] == [
-        0.3,
-        0.6,
-        0.9,
-        0.7,
-        0.4,
-        0.2,
-    ]
-    assert not ft.failed and ft.redetection is None
-    np.testing.assert_array_equal(ft.next_start, ft.iterations[2].box_in)
 
 
 def test_lag_must_not_be_negative():
