@@ -11,6 +11,9 @@ such flip. The comparison reports, beside the means:
 - the *flips*: units where B is ahead or behind by at least ``flip`` AUC, which is where
   a small mean difference usually comes from.
 
+A side with one run per sequence (a deterministic tracker: CSRT, KCF) pairs that run with
+every seed of the other side.
+
 Pure functions over the summaries' dicts; the CLI reads the files.
 """
 
@@ -64,6 +67,7 @@ class Comparison:
     losses: int  # units where B is behind by >= flip
     flip: float
     unpaired: int  # units in only one of the two summaries (left out)
+    repeated: str | None = None  # "A" or "B": the side whose single runs pair with every seed
 
     @property
     def mean_a(self) -> float:
@@ -126,6 +130,11 @@ def compare(
     ``seeds``); every sequence must have the same seeds in both, or it is an error."""
     name_a, units_a = _units(a, tracker_a, "A")
     name_b, units_b = _units(b, tracker_b, "B")
+    repeated = None
+    if _single(units_a) and not _single(units_b):
+        units_a, repeated = _repeat(units_a, units_b), "A"
+    elif _single(units_b) and not _single(units_a):
+        units_b, repeated = _repeat(units_b, units_a), "B"
     keys = units_a.keys() & units_b.keys()
     if seeds is not None:
         keys = {k for k in keys if k[1] in seeds}
@@ -166,7 +175,22 @@ def compare(
         losses=int((d <= -flip).sum()),
         flip=flip,
         unpaired=len(in_a ^ in_b),
+        repeated=repeated,
     )
+
+
+def _single(units: dict[tuple[str, int], float]) -> bool:
+    """One run per sequence."""
+    names = [n for n, _ in units]
+    return len(names) == len(set(names))
+
+
+def _repeat(
+    single: dict[tuple[str, int], float], other: dict[tuple[str, int], float]
+) -> dict[tuple[str, int], float]:
+    """``single``'s run of each sequence under every seed ``other`` ran it with."""
+    by_name = {n: v for (n, _), v in single.items()}
+    return {(n, s): by_name[n] for n, s in other if n in by_name}
 
 
 def load_summary(path: Path) -> dict[str, Any]:
@@ -202,6 +226,8 @@ def format_comparison(c: Comparison, label_a: str = "A", label_b: str = "B") -> 
         f"{c.losses} lost, of {len(c.sequences) * len(c.seeds)} runs",
         f"verdict: {c.verdict}",
     ]
+    if c.repeated:
+        lines.append(f"({c.repeated} has one run per sequence: it pairs with every seed)")
     if c.unpaired:
         lines.append(f"({c.unpaired} runs in only one of the two were left out)")
     return "\n".join(lines)

@@ -64,6 +64,17 @@ def test_pairs_only_shared_runs_and_filters_seeds():
     assert [s.seed for s in later.seeds] == [1, 2] and later.unpaired == 0
 
 
+def test_a_deterministic_trackers_single_runs_pair_with_every_seed():
+    csrt = {"s1": [0.55], "s2": [0.35], "s3": [0.75]}  # seed 0 only
+    c = compare(_summary(A), _summary(csrt, "csrt"))
+    assert c.repeated == "B" and c.unpaired == 0 and c.tracker_b == "csrt"
+    assert [s.seed for s in c.seeds] == [0, 1, 2]
+    assert c.diff == pytest.approx(-0.05 / 3)
+    assert [round(q.diff, 3) for q in c.sequences] == [-0.05, 0.05, -0.05]
+    assert compare(_summary(csrt, "csrt"), _summary(A)).repeated == "A"
+    assert compare(_summary(csrt), _summary(csrt)).repeated is None  # both single: as they are
+
+
 @pytest.mark.parametrize(
     "a, b, kwargs, message",
     [
