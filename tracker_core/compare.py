@@ -35,20 +35,12 @@ class CompareError(ValueError):
 
 
 @dataclass(frozen=True, slots=True)
-class SequenceDiff:
-    name: str
-    a: float  # mean AUC over the paired seeds
-    b: float
+class PairedMean:
+    """A's and B's mean AUC over the paired runs of one sequence (``key`` its name: the mean
+    over its seeds) or of one seed (``key`` the seed: the mean over the sequences)."""
 
-    @property
-    def diff(self) -> float:
-        return self.b - self.a
-
-
-@dataclass(frozen=True, slots=True)
-class SeedDiff:
-    seed: int
-    a: float  # mean AUC over the paired sequences
+    key: str | int
+    a: float
     b: float
 
     @property
@@ -60,8 +52,8 @@ class SeedDiff:
 class Comparison:
     tracker_a: str
     tracker_b: str
-    sequences: tuple[SequenceDiff, ...]
-    seeds: tuple[SeedDiff, ...]
+    sequences: tuple[PairedMean, ...]
+    seeds: tuple[PairedMean, ...]
     ci: tuple[float, float]  # 95 % bootstrap interval of the mean difference (B - A)
     gains: int  # units where B is ahead by >= flip
     losses: int  # units where B is behind by >= flip
@@ -163,11 +155,11 @@ def compare(
         tracker_a=name_a,
         tracker_b=name_b,
         sequences=tuple(
-            SequenceDiff(n, float(grid_a[i].mean()), float(grid_b[i].mean()))
+            PairedMean(n, float(grid_a[i].mean()), float(grid_b[i].mean()))
             for i, n in enumerate(names)
         ),
         seeds=tuple(
-            SeedDiff(s, float(grid_a[:, j].mean()), float(grid_b[:, j].mean()))
+            PairedMean(s, float(grid_a[:, j].mean()), float(grid_b[:, j].mean()))
             for j, s in enumerate(used)
         ),
         ci=(float(lo), float(hi)),
@@ -207,14 +199,14 @@ def load_summary(path: Path) -> dict[str, Any]:
 def format_comparison(c: Comparison, label_a: str = "A", label_b: str = "B") -> str:
     """The per-sequence and per-seed tables and the verdict, as text."""
     lines = [f"A = {label_a} ({c.tracker_a}), B = {label_b} ({c.tracker_b})", ""]
-    width = max(8, *(len(s.name) for s in c.sequences))
+    width = max(8, *(len(str(q.key)) for q in c.sequences))
     lines.append(f"{'sequence':<{width}}      A      B    B-A")
     for q in c.sequences:
-        lines.append(f"{q.name:<{width}}  {q.a:.3f}  {q.b:.3f}  {q.diff:+.3f}")
+        lines.append(f"{q.key:<{width}}  {q.a:.3f}  {q.b:.3f}  {q.diff:+.3f}")
     lines.append("")
     lines.append(f"{'seed':<{width}}      A      B    B-A")
     for s in c.seeds:
-        lines.append(f"{s.seed:<{width}}  {s.a:.3f}  {s.b:.3f}  {s.diff:+.3f}")
+        lines.append(f"{s.key:<{width}}  {s.a:.3f}  {s.b:.3f}  {s.diff:+.3f}")
     std_a = np.std([s.a for s in c.seeds])
     std_b = np.std([s.b for s in c.seeds])
     lines += [

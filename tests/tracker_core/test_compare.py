@@ -34,7 +34,7 @@ def test_a_uniform_gain_is_exact_and_its_interval_is_a_point():
     assert c.ci == pytest.approx((0.05, 0.05))
     assert c.seeds_ahead == 3 and c.gains == c.losses == 0 and c.unpaired == 0
     assert c.verdict.startswith("B ahead")
-    assert [s.name for s in c.sequences] == ["s1", "s2", "s3"]
+    assert [q.key for q in c.sequences] == ["s1", "s2", "s3"]
     assert c.mean_a == pytest.approx((0.6 + 0.3 + 0.8) / 3)
 
 
@@ -58,17 +58,17 @@ def test_a_uniform_loss_is_behind():
 def test_pairs_only_shared_runs_and_filters_seeds():
     more = {k: vs + [0.0, 0.0, 0.0] for k, vs in A.items()}  # seeds 3-5 as well
     c = compare(_summary(more), _summary(A))
-    assert [s.seed for s in c.seeds] == [0, 1, 2] and c.unpaired == 9
+    assert [s.key for s in c.seeds] == [0, 1, 2] and c.unpaired == 9
     assert c.diff == pytest.approx(0.0)
     later = compare(_summary(more), _summary(A), seeds=(1, 2))
-    assert [s.seed for s in later.seeds] == [1, 2] and later.unpaired == 0
+    assert [s.key for s in later.seeds] == [1, 2] and later.unpaired == 0
 
 
 def test_a_deterministic_trackers_single_runs_pair_with_every_seed():
     csrt = {"s1": [0.55], "s2": [0.35], "s3": [0.75]}  # seed 0 only
     c = compare(_summary(A), _summary(csrt, "csrt"))
     assert c.repeated == "B" and c.unpaired == 0 and c.tracker_b == "csrt"
-    assert [s.seed for s in c.seeds] == [0, 1, 2]
+    assert [s.key for s in c.seeds] == [0, 1, 2]
     assert c.diff == pytest.approx(-0.05 / 3)
     assert [round(q.diff, 3) for q in c.sequences] == [-0.05, 0.05, -0.05]
     assert compare(_summary(csrt, "csrt"), _summary(A)).repeated == "A"
