@@ -87,8 +87,11 @@ class Comparison:
         return "no difference shown (the interval includes 0)"
 
 
-def _units(summary: dict[str, Any], tracker: str | None, label: str) -> tuple[str, dict]:
-    trackers = summary.get("trackers")
+def _units(
+    summary: dict[str, Any], tracker: str | None, label: str
+) -> tuple[str, dict[tuple[str, int], float]]:
+    """The tracker's name and its AUC per (sequence, seed)."""
+    trackers = summary.get("trackers") if isinstance(summary, dict) else None
     if not isinstance(trackers, dict) or not trackers:
         raise CompareError(f"{label}: not a `timr eval` summary (no trackers)")
     if tracker is None:
@@ -100,11 +103,14 @@ def _units(summary: dict[str, Any], tracker: str | None, label: str) -> tuple[st
         tracker = next(iter(trackers))
     if tracker not in trackers:
         raise CompareError(f"{label} has no tracker {tracker!r} ({', '.join(sorted(trackers))})")
-    units = {
-        (name, int(run["seed"])): float(run["auc"])
-        for name, seq in trackers[tracker]["sequences"].items()
-        for run in seq["seeds"]
-    }
+    try:
+        units = {
+            (name, int(run["seed"])): float(run["auc"])
+            for name, seq in trackers[tracker]["sequences"].items()
+            for run in seq["seeds"]
+        }
+    except (KeyError, TypeError, ValueError, AttributeError) as exc:
+        raise CompareError(f"{label}: {tracker}'s results are malformed ({exc!r})") from None
     return tracker, units
 
 

@@ -82,6 +82,8 @@ def test_a_deterministic_trackers_single_runs_pair_with_every_seed():
         (_summary(A), _summary({"s1": [0.5, 0.6, 0.7], "s2": [0.2]}), {}, "missing"),
         (_summary(A), _summary(A, "csrt"), {"tracker_b": "timr-mt"}, "no tracker 'timr-mt'"),
         ({"config": {}}, _summary(A), {}, "not a `timr eval` summary"),
+        ([1, 2], _summary(A), {}, "not a `timr eval` summary"),
+        ({"trackers": {"timr-mt": {"sequences": {"s1": {}}}}}, _summary(A), {}, "malformed"),
         (
             {"trackers": {**_summary(A)["trackers"], **_summary(A, "csrt")["trackers"]}},
             _summary(A),
