@@ -63,7 +63,8 @@ class TrackerParams:
     # this; below it the box stays where the track was lost (py-MDNet). The frame still
     # fails (nothing is remembered, the velocity is forgotten), and the next re-detection
     # searches around the new box at ``candidate_trans`` again, as after a found target.
-    # Above ``confidence_threshold``: off.
+    # Above ``confidence_threshold``: off. Cross-validated on data/train (round 16): 0.3
+    # level with the default on 6 seeds, 0.1 behind (it follows distractors); off.
     lost_follow: float = 1.0
     # --- candidate proposals before refining (ours, issue 12; 0 = the thesis: refine from
     # the last box; 4 held-out data/train sequences, full length, random-head lite0
@@ -153,6 +154,7 @@ class TrackerParams:
     # later failures would retrain on the same data). Lost from frame 1 (data/train Skiing),
     # each such update pushed the first frame's samples further and the target's score on
     # the next frames, 0.18-0.48 at first, towards 0.
+    # Cross-validated (round 16): level with the default on 6 seeds (+0.003); off.
     failure_update_fresh: bool = False
     # ours (issue 12 round 8): this share of every online update's batches (transformation
     # samples, positives, the negatives' pool) is drawn from the boxes that were given, not
