@@ -133,9 +133,10 @@ def compare(
         units_a, repeated = _repeat(units_a, units_b), "A"
     elif _single(units_b) and not _single(units_a):
         units_b, repeated = _repeat(units_b, units_a), "B"
-    keys = units_a.keys() & units_b.keys()
     if seeds is not None:
-        keys = {k for k in keys if k[1] in seeds}
+        units_a = {k: v for k, v in units_a.items() if k[1] in seeds}
+        units_b = {k: v for k, v in units_b.items() if k[1] in seeds}
+    keys = units_a.keys() & units_b.keys()
     if not keys:
         raise CompareError("A and B share no (sequence, seed) run")
     names = sorted({k[0] for k in keys})
@@ -155,8 +156,6 @@ def compare(
     cols = rng.integers(0, len(used), (resamples, len(names), len(used)))
     draws = d[rows[:, :, None], cols].mean(axis=(1, 2))
     lo, hi = np.percentile(draws, [2.5, 97.5])
-    in_a = {k for k in units_a if seeds is None or k[1] in seeds}
-    in_b = {k for k in units_b if seeds is None or k[1] in seeds}
     return Comparison(
         tracker_a=name_a,
         tracker_b=name_b,
@@ -172,7 +171,7 @@ def compare(
         gains=int((d >= flip).sum()),
         losses=int((d <= -flip).sum()),
         flip=flip,
-        unpaired=len(in_a ^ in_b),
+        unpaired=len(units_a.keys() ^ units_b.keys()),
         repeated=repeated,
     )
 
