@@ -6,6 +6,7 @@
               [--jobs N] [--ray ADDRESS|auto] [--max-frames N] [--weights FILE]
               [--folds K] [--nano-dir DIR] [--protocol otb|vot|both] --out DIR
     timr compare A B [--tracker NAME] [--tracker-b NAME] [--seeds 0,1,2] [--flip AUC]
+                     [--workflow NAME] [--workflow-b NAME]
 
 SOURCE is a sequence folder (OTB, UAV123, TC-128, VOT layouts), a video file, or ``demo``
 (the built-in synthetic sequence). ``--box`` is in 0-based pixels (top-left x, y and size,
@@ -22,7 +23,8 @@ Reruns skip the runs already done. ``--folds K`` cross-validates (tracker_core.f
 
 ``compare`` pairs two ``eval`` results (their ``--out`` folders or summary.json files) run
 by run (tracker_core.compare): per-sequence and per-seed differences, a bootstrap interval
-of the mean difference, and the runs that flipped.
+of the mean difference, and the runs that flipped. Given two annotation-effort JSONs
+(bench/annotation_effort.py) it compares corrections per 100 frames of one ``--workflow``.
 """
 
 from __future__ import annotations
@@ -42,7 +44,17 @@ import torch
 from tqdm import tqdm
 
 from tracker_core.boxes import Box, iou_cxcywh, xywh_to_cxcywh
-from tracker_core.compare import FLIP_AUC, CompareError, compare, format_comparison, load_summary
+from tracker_core.compare import (
+    FLIP_AUC,
+    FLIP_CORRECTIONS,
+    CompareError,
+    compare,
+    compare_effort,
+    format_comparison,
+    format_effort_comparison,
+    load_summary,
+    summary_kind,
+)
 from tracker_core.datasets import Sequence, SequenceError, load_sequences, write_otb_boxes
 from tracker_core.evaluation import PROTOCOLS, EvalConfig, format_table, run_evaluation
 from tracker_core.params import TrackerParams, add_variant_arguments, with_overrides
@@ -297,24 +309,45 @@ def parse_seeds(text: str) -> tuple[int, ...]:
 
 def cmd_compare(args: argparse.Namespace) -> int:
     try:
-        result = compare(
-            load_summary(args.a),
-            load_summary(args.b),
-            args.tracker,
-            args.tracker_b or args.tracker,
-            args.seeds,
-            args.flip,
-        )
+        a, b = load_summary(args.a), load_summary(args.b)
+        if summary_kind(a, b) == "effort":
+            text = _compare_effort(a, b, args)
+        else:
+            text = _compare_eval(a, b, args)
     except CompareError as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
-    print(format_comparison(result, str(args.a), str(args.b)))
+    print(text)
     return 0
 
 
+def _compare_eval(a: dict[str, Any], b: dict[str, Any], args: argparse.Namespace) -> str:
+    if args.workflow or args.workflow_b:
+        raise CompareError(
+            "--workflow is for annotation-effort JSONs: these are `timr eval` results"
+        )
+    flip = FLIP_AUC if args.flip is None else args.flip
+    result = compare(a, b, args.tracker, args.tracker_b or args.tracker, args.seeds, flip)
+    return format_comparison(result, str(args.a), str(args.b))
+
+
+def _compare_effort(a: dict[str, Any], b: dict[str, Any], args: argparse.Namespace) -> str:
+    if args.tracker or args.tracker_b:
+        raise CompareError(
+            "--tracker is for `timr eval` results: these are annotation-effort JSONs"
+        )
+    flip = FLIP_CORRECTIONS if args.flip is None else args.flip
+    result = compare_effort(a, b, args.workflow, args.workflow_b or args.workflow, args.seeds, flip)
+    return format_effort_comparison(result, str(args.a), str(args.b))
+
+
 def _add_compare(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
-    cp = sub.add_parser("compare", help="pair two `timr eval` results run by run: is B ahead?")
-    cp.add_argument("a", type=Path, help="`timr eval --out` folder (or its summary.json)")
+    cp = sub.add_parser(
+        "compare", help="pair two `timr eval` results (or effort JSONs) run by run: is B ahead?"
+    )
+    cp.add_argument(
+        "a", type=Path, help="`timr eval --out` folder (or its summary.json), or an effort JSON"
+    )
     cp.add_argument("b", type=Path, help="the other one")
     cp.add_argument(
         "--tracker", default=None, help="tracker to compare (needed if A holds several)"
@@ -322,7 +355,15 @@ def _add_compare(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> No
     cp.add_argument("--tracker-b", default=None, help="B's tracker, if not the same as A's")
     cp.add_argument("--seeds", type=parse_seeds, default=None, help="only these seeds (e.g. 3,4,5)")
     cp.add_argument(
-        "--flip", type=float, default=FLIP_AUC, help=f"AUC change counted as a flip ({FLIP_AUC})"
+        "--workflow", default=None, help="effort JSONs: workflow to compare (if A holds several)"
+    )
+    cp.add_argument("--workflow-b", default=None, help="B's workflow, if not the same as A's")
+    cp.add_argument(
+        "--flip",
+        type=float,
+        default=None,
+        help=f"change of one run counted as a flip: AUC ({FLIP_AUC}), or for effort JSONs "
+        f"corrections ({FLIP_CORRECTIONS:g})",
     )
     cp.set_defaults(func=cmd_compare)
 

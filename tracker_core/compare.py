@@ -14,6 +14,17 @@ such flip. The comparison reports, beside the means:
 A side with one run per sequence (a deterministic tracker: CSRT, KCF) pairs that run with
 every seed of the other side.
 
+Two annotation-effort JSONs (``bench/annotation_effort.py``) pair the same way
+(:func:`compare_effort`), on one workflow of each: the unit is one run's correction count,
+the figure is corrections per 100 frames over all paired sequences, frame-weighted as the
+bench defines it (100 * sum of corrections / sum of frames), and lower is better. Its
+bootstrap resamples sequences, then seeds, as above, and takes that ratio of each draw. A
+flip there is a run whose correction count differs by at least ``flip`` *corrections*
+(:data:`FLIP_CORRECTIONS`): a count, not a rate, because one lost target costs a few
+re-drawn boxes whatever the video's length. Single runs are not repeated over seeds there:
+every effort run is a TIMR run, which a seed changes. A sequence whose frame count differs
+between A and B is an error (the two did not annotate the same video).
+
 Pure functions over the summaries' dicts; the CLI reads the files.
 """
 
@@ -22,12 +33,19 @@ from __future__ import annotations
 import json
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import Any, Literal
 
 import numpy as np
 
 #: AUC change of one unit that counts as a flip (a target held on one side, lost on the other)
 FLIP_AUC = 0.2
+#: change in one run's correction count that counts as a flip (a target lost: boxes re-drawn)
+FLIP_CORRECTIONS = 3.0
+
+#: a metric's value per (sequence, seed) run
+Units = dict[tuple[str, int], float]
+#: what a summary holds: `timr eval` results or annotation-effort results
+Kind = Literal["eval", "effort"]
 
 
 class CompareError(ValueError):
@@ -87,22 +105,26 @@ class Comparison:
         return "no difference shown (the interval includes 0)"
 
 
-def _units(
-    summary: dict[str, Any], tracker: str | None, label: str
-) -> tuple[str, dict[tuple[str, int], float]]:
+def _pick(named: dict[str, Any], name: str | None, label: str, what: str, option: str) -> str:
+    """``name``, or the only key of ``named`` where it is None; an error listing them else."""
+    listed = ", ".join(sorted(named))
+    if name is None:
+        if len(named) != 1:
+            raise CompareError(
+                f"{label} holds {len(named)} {what}s ({listed}): name one with {option}"
+            )
+        name = next(iter(named))
+    if name not in named:
+        raise CompareError(f"{label} has no {what} {name!r} ({listed})")
+    return name
+
+
+def _units(summary: dict[str, Any], tracker: str | None, label: str) -> tuple[str, Units]:
     """The tracker's name and its AUC per (sequence, seed)."""
     trackers = summary.get("trackers") if isinstance(summary, dict) else None
     if not isinstance(trackers, dict) or not trackers:
         raise CompareError(f"{label}: not a `timr eval` summary (no trackers)")
-    if tracker is None:
-        if len(trackers) != 1:
-            raise CompareError(
-                f"{label} holds {len(trackers)} trackers ({', '.join(sorted(trackers))}): "
-                "name one with --tracker"
-            )
-        tracker = next(iter(trackers))
-    if tracker not in trackers:
-        raise CompareError(f"{label} has no tracker {tracker!r} ({', '.join(sorted(trackers))})")
+    tracker = _pick(trackers, tracker, label, "tracker", "--tracker")
     try:
         units = {
             (name, int(run["seed"])): float(run["auc"])
@@ -112,6 +134,60 @@ def _units(
     except (KeyError, TypeError, ValueError, AttributeError) as exc:
         raise CompareError(f"{label}: {tracker}'s results are malformed ({exc!r})") from None
     return tracker, units
+
+
+@dataclass(frozen=True, slots=True)
+class _Paired:
+    """The runs both sides hold, as (sequences, seeds) grids of their values."""
+
+    names: tuple[str, ...]
+    seeds: tuple[int, ...]
+    a: np.ndarray  # (sequences, seeds)
+    b: np.ndarray  # (sequences, seeds)
+    unpaired: int  # units in only one of the two (left out)
+
+
+def _pair(units_a: Units, units_b: Units, seeds: tuple[int, ...] | None) -> _Paired:
+    """Pair the units both hold (optionally only ``seeds``); every paired sequence must have
+    the same seeds on both sides, or it is an error."""
+    if seeds is not None:
+        units_a = {k: v for k, v in units_a.items() if k[1] in seeds}
+        units_b = {k: v for k, v in units_b.items() if k[1] in seeds}
+    keys = units_a.keys() & units_b.keys()
+    if not keys:
+        raise CompareError("A and B share no (sequence, seed) run")
+    names = sorted({k[0] for k in keys})
+    used = sorted({k[1] for k in keys})
+    missing = [(n, s) for n in names for s in used if (n, s) not in keys]
+    if missing:
+        n, s = missing[0]
+        raise CompareError(
+            f"{len(missing)} paired runs missing, e.g. {n} seed {s}: give --seeds "
+            "the seeds both summaries ran on every sequence"
+        )
+    return _Paired(
+        names=tuple(names),
+        seeds=tuple(used),
+        a=np.array([[units_a[(n, s)] for s in used] for n in names]),
+        b=np.array([[units_b[(n, s)] for s in used] for n in names]),
+        unpaired=len(units_a.keys() ^ units_b.keys()),
+    )
+
+
+def _interval(
+    d: np.ndarray, weights: np.ndarray, resamples: int, rng_seed: int
+) -> tuple[float, float]:
+    """95 % bootstrap interval of ``mean(d) / mean(weights)``: ``d`` (sequences, seeds) the
+    paired differences, ``weights`` (sequences,) what each sequence's runs are divided by
+    (ones for a plain mean; frames for a rate). Each draw resamples the sequences, then the
+    seeds within each resampled sequence."""
+    n, m = d.shape
+    rng = np.random.default_rng(rng_seed)
+    rows = rng.integers(0, n, (resamples, n))
+    cols = rng.integers(0, m, (resamples, n, m))
+    draws = d[rows[:, :, None], cols].mean(axis=(1, 2)) / weights[rows].mean(axis=1)
+    lo, hi = np.percentile(draws, [2.5, 97.5])
+    return float(lo), float(hi)
 
 
 def compare(
@@ -133,61 +209,189 @@ def compare(
         units_a, repeated = _repeat(units_a, units_b), "A"
     elif _single(units_b) and not _single(units_a):
         units_b, repeated = _repeat(units_b, units_a), "B"
-    if seeds is not None:
-        units_a = {k: v for k, v in units_a.items() if k[1] in seeds}
-        units_b = {k: v for k, v in units_b.items() if k[1] in seeds}
-    keys = units_a.keys() & units_b.keys()
-    if not keys:
-        raise CompareError("A and B share no (sequence, seed) run")
-    names = sorted({k[0] for k in keys})
-    used = sorted({k[1] for k in keys})
-    missing = [(n, s) for n in names for s in used if (n, s) not in keys]
-    if missing:
-        n, s = missing[0]
-        raise CompareError(
-            f"{len(missing)} paired runs missing, e.g. {n} seed {s}: give --seeds "
-            "the seeds both summaries ran on every sequence"
-        )
-    grid_a = np.array([[units_a[(n, s)] for s in used] for n in names])  # (sequences, seeds)
-    grid_b = np.array([[units_b[(n, s)] for s in used] for n in names])
-    d = grid_b - grid_a
-    rng = np.random.default_rng(rng_seed)
-    rows = rng.integers(0, len(names), (resamples, len(names)))
-    cols = rng.integers(0, len(used), (resamples, len(names), len(used)))
-    draws = d[rows[:, :, None], cols].mean(axis=(1, 2))
-    lo, hi = np.percentile(draws, [2.5, 97.5])
+    p = _pair(units_a, units_b, seeds)
+    d = p.b - p.a
+    # a plain mean: dividing by ones leaves every draw as it is
+    ci = _interval(d, np.ones(len(p.names)), resamples, rng_seed)
     return Comparison(
         tracker_a=name_a,
         tracker_b=name_b,
         sequences=tuple(
-            PairedMean(n, float(grid_a[i].mean()), float(grid_b[i].mean()))
-            for i, n in enumerate(names)
+            PairedMean(n, float(p.a[i].mean()), float(p.b[i].mean())) for i, n in enumerate(p.names)
         ),
         seeds=tuple(
-            PairedMean(s, float(grid_a[:, j].mean()), float(grid_b[:, j].mean()))
-            for j, s in enumerate(used)
+            PairedMean(s, float(p.a[:, j].mean()), float(p.b[:, j].mean()))
+            for j, s in enumerate(p.seeds)
         ),
-        ci=(float(lo), float(hi)),
+        ci=ci,
         gains=int((d >= flip).sum()),
         losses=int((d <= -flip).sum()),
         flip=flip,
-        unpaired=len(units_a.keys() ^ units_b.keys()),
+        unpaired=p.unpaired,
         repeated=repeated,
     )
 
 
-def _single(units: dict[tuple[str, int], float]) -> bool:
+def _single(units: Units) -> bool:
     """One run per sequence."""
     names = [n for n, _ in units]
     return len(names) == len(set(names))
 
 
-def _repeat(
-    single: dict[tuple[str, int], float], other: dict[tuple[str, int], float]
-) -> dict[tuple[str, int], float]:
+def _repeat(single: Units, other: Units) -> Units:
     """``single``'s run of each sequence under every seed ``other`` ran it with."""
     by_name = {n: v for (n, _), v in single.items()}
     return {(n, s): by_name[n] for n, s in other if n in by_name}
+
+
+# --------------------------------------------------------------------------- annotation effort
+
+
+@dataclass(frozen=True, slots=True)
+class EffortComparison:
+    """Two annotation-effort results paired run by run. ``sequences`` hold each sequence's
+    corrections per 100 frames (mean over its seeds), ``seeds`` each seed's over all paired
+    sequences (frame-weighted), ``frames`` each paired sequence's length (as ``sequences``)."""
+
+    workflow_a: str
+    workflow_b: str
+    sequences: tuple[PairedMean, ...]
+    seeds: tuple[PairedMean, ...]
+    frames: tuple[int, ...]
+    ci: tuple[float, float]  # 95 % bootstrap interval of the difference per 100 frames (B - A)
+    fewer: int  # runs where B needs >= flip corrections fewer
+    more: int  # runs where B needs >= flip corrections more
+    flip: float  # corrections
+    unpaired: int  # runs in only one of the two (left out)
+
+    @property
+    def mean_a(self) -> float:
+        """A's corrections per 100 frames over all paired sequences, mean over seeds."""
+        return float(np.mean([s.a for s in self.seeds]))
+
+    @property
+    def mean_b(self) -> float:
+        return float(np.mean([s.b for s in self.seeds]))
+
+    @property
+    def diff(self) -> float:
+        return self.mean_b - self.mean_a
+
+    @property
+    def seeds_fewer(self) -> int:
+        """Seeds on which B needs fewer corrections."""
+        return sum(s.diff < 0 for s in self.seeds)
+
+    @property
+    def verdict(self) -> str:
+        lo, hi = self.ci
+        if hi < 0:
+            return "B needs fewer corrections (the interval excludes 0)"
+        if lo > 0:
+            return "B needs more corrections (the interval excludes 0)"
+        return "no difference shown (the interval includes 0)"
+
+
+def _effort_units(
+    summary: dict[str, Any], workflow: str | None, label: str
+) -> tuple[str, Units, dict[str, int]]:
+    """The workflow's name, its correction count per (sequence, seed) and each sequence's
+    frame count."""
+    workflows = summary.get("workflows") if isinstance(summary, dict) else None
+    if not isinstance(workflows, dict) or not workflows:
+        raise CompareError(f"{label}: not an annotation-effort JSON (no workflows)")
+    workflow = _pick(workflows, workflow, label, "workflow", "--workflow")
+    try:
+        sequences = workflows[workflow]["sequences"]
+        units = {
+            (name, int(run["seed"])): float(run["corrections"])
+            for name, seq in sequences.items()
+            for run in seq["runs"]
+        }
+        frames = {name: int(seq["frames"]) for name, seq in sequences.items()}
+    except (KeyError, TypeError, ValueError, AttributeError) as exc:
+        raise CompareError(f"{label}: {workflow}'s results are malformed ({exc!r})") from None
+    return workflow, units, frames
+
+
+def _same_frames(
+    names: tuple[str, ...], frames_a: dict[str, int], frames_b: dict[str, int]
+) -> None:
+    for n in names:
+        if frames_a[n] != frames_b[n]:
+            raise CompareError(
+                f"{n}: A annotated {frames_a[n]} frames, B {frames_b[n]}: not the same video"
+            )
+
+
+def compare_effort(
+    a: dict[str, Any],
+    b: dict[str, Any],
+    workflow_a: str | None = None,
+    workflow_b: str | None = None,
+    seeds: tuple[int, ...] | None = None,
+    flip: float = FLIP_CORRECTIONS,
+    resamples: int = 4000,
+    rng_seed: int = 0,
+) -> EffortComparison:
+    """Pair ``a`` and ``b`` (annotation-effort JSON dicts) on the runs both hold (optionally
+    only ``seeds``), as :func:`compare` does; their paired sequences must have the same
+    frame counts."""
+    name_a, units_a, frames_a = _effort_units(a, workflow_a, "A")
+    name_b, units_b, frames_b = _effort_units(b, workflow_b, "B")
+    p = _pair(units_a, units_b, seeds)
+    _same_frames(p.names, frames_a, frames_b)
+    frames = np.array([frames_a[n] for n in p.names], dtype=float)  # (sequences,)
+    total = frames.sum()
+    d = p.b - p.a  # corrections, (sequences, seeds)
+    return EffortComparison(
+        workflow_a=name_a,
+        workflow_b=name_b,
+        sequences=tuple(
+            PairedMean(n, _per_100(p.a[i].mean(), frames[i]), _per_100(p.b[i].mean(), frames[i]))
+            for i, n in enumerate(p.names)
+        ),
+        seeds=tuple(
+            PairedMean(s, _per_100(p.a[:, j].sum(), total), _per_100(p.b[:, j].sum(), total))
+            for j, s in enumerate(p.seeds)
+        ),
+        frames=tuple(int(f) for f in frames),
+        ci=_interval(100 * d, frames, resamples, rng_seed),
+        fewer=int((d <= -flip).sum()),
+        more=int((d >= flip).sum()),
+        flip=flip,
+        unpaired=p.unpaired,
+    )
+
+
+def _per_100(corrections: float, frames: float) -> float:
+    return float(100 * corrections / frames)
+
+
+def summary_kind(a: dict[str, Any], b: dict[str, Any]) -> Kind:
+    """Whether ``a`` and ``b`` are both `timr eval` summaries or both annotation-effort
+    JSONs; an error where either is neither, or they are not of one kind."""
+    kind_a, kind_b = _kind(a, "A"), _kind(b, "B")
+    if kind_a != kind_b:
+        raise CompareError(f"A is {_KINDS[kind_a]}, B {_KINDS[kind_b]}: compare like with like")
+    return kind_a
+
+
+_KINDS: dict[Kind, str] = {
+    "eval": "a `timr eval` summary",
+    "effort": "an annotation-effort JSON (bench/annotation_effort.py)",
+}
+
+
+def _kind(summary: dict[str, Any], label: str) -> Kind:
+    if isinstance(summary, dict) and "trackers" in summary:
+        return "eval"
+    if isinstance(summary, dict) and "workflows" in summary:
+        return "effort"
+    raise CompareError(
+        f"{label}: neither a `timr eval` summary (no trackers) "
+        "nor an annotation-effort JSON (no workflows)"
+    )
 
 
 def load_summary(path: Path) -> dict[str, Any]:
@@ -225,6 +429,41 @@ def format_comparison(c: Comparison, label_a: str = "A", label_b: str = "B") -> 
     ]
     if c.repeated:
         lines.append(f"({c.repeated} has one run per sequence: it pairs with every seed)")
+    if c.unpaired:
+        lines.append(f"({c.unpaired} runs in only one of the two were left out)")
+    return "\n".join(lines)
+
+
+def format_effort_comparison(c: EffortComparison, label_a: str = "A", label_b: str = "B") -> str:
+    """The per-sequence and per-seed tables of corrections per 100 frames and the verdict."""
+    lines = [
+        f"A = {label_a} ({c.workflow_a}), B = {label_b} ({c.workflow_b})",
+        "corrections per 100 frames: lower is better",
+        "",
+    ]
+    width = max(8, *(len(str(q.key)) for q in c.sequences))
+    lines.append(f"{'sequence':<{width}}  frames       A       B     B-A")
+    for q, frames in zip(c.sequences, c.frames, strict=True):
+        lines.append(f"{q.key:<{width}}  {frames:>6}  {q.a:6.3f}  {q.b:6.3f}  {q.diff:+6.3f}")
+    lines.append("")
+    lines.append(f"{'seed':<{width}}  {'':>6}       A       B     B-A")
+    for s in c.seeds:
+        lines.append(f"{s.key:<{width}}  {'':>6}  {s.a:6.3f}  {s.b:6.3f}  {s.diff:+6.3f}")
+    total = sum(c.frames)
+    std_a = np.std([s.a for s in c.seeds])
+    std_b = np.std([s.b for s in c.seeds])
+    lines += [
+        "",
+        f"all {len(c.sequences)} sequences ({total} frames), mean over seeds: "
+        f"A {c.mean_a:.3f} ± {std_a:.3f} ({c.mean_a * total / 100:.1f} corrections), "
+        f"B {c.mean_b:.3f} ± {std_b:.3f} ({c.mean_b * total / 100:.1f})",
+        f"B - A = {c.diff:+.3f} per 100 frames, 95 % interval [{c.ci[0]:+.3f}, {c.ci[1]:+.3f}] "
+        f"(bootstrap over sequences and seeds); B needs fewer on {c.seeds_fewer} of "
+        f"{len(c.seeds)} seeds",
+        f"flips (|B - A| >= {c.flip:g} corrections on one sequence and seed): {c.fewer} fewer, "
+        f"{c.more} more, of {len(c.sequences) * len(c.seeds)} runs",
+        f"verdict: {c.verdict}",
+    ]
     if c.unpaired:
         lines.append(f"({c.unpaired} runs in only one of the two were left out)")
     return "\n".join(lines)
