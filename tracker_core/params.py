@@ -293,12 +293,6 @@ class TrackerParams:
     # next frame searches from the refined one (``FrameTrace.tracked_box``); True: from the
     # regressed one, so its aspect ratio carries on.
     bbox_regression_feedback: bool = False
-    # ours (issue 12 round 17): on an accepted frame, the next frame searches from the refined
-    # box with its centre and area kept and its aspect ratio moved this far (in log space)
-    # towards the regressed box's: the refinement's groups cannot change the aspect, the
-    # regression can, without feeding back its centre and size. 0: off (the refined box);
-    # 1: the regressed box's aspect. Ignored with ``bbox_regression_feedback``.
-    bbox_regression_aspect_feedback: float = 0.0
     # --- shared features (ours: see tracker_core.patches)
     cell_stride: float = BOX_CELL_STRIDE  # conv3 cells on the box edges (patches.py)
     # room (x stride input px) for the box to move within a frame, around what the frame's
@@ -334,8 +328,6 @@ class TrackerParams:
             raise ValueError("rejected_negatives must be >= 0")
         if self.bbox_regression_samples < 0 or self.bbox_regression_alpha <= 0:
             raise ValueError("bbox_regression_samples must be >= 0 and its alpha > 0")
-        if not 0.0 <= self.bbox_regression_aspect_feedback <= 1.0:
-            raise ValueError("bbox_regression_aspect_feedback must be in [0, 1]")
         if self.frame_hard_negatives < 0:
             raise ValueError("frame_hard_negatives must be >= 0")
         if self.frame_negative_pool < self.frame_negatives:

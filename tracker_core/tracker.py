@@ -594,9 +594,6 @@ class TIMRTracker:
                 result = self._regress(ff, box)
                 if p.bbox_regression_feedback:
                     box = result
-                elif p.bbox_regression_aspect_feedback:
-                    rate = p.bbox_regression_aspect_feedback
-                    box = clip_cxcywh(_toward_aspect(box, result, rate), *self._frame_size)[0]
         t_regress = time.perf_counter() - t0 - (ff.seconds - feat_before)
         # Lines 20-22: updates.
         reason: UpdateReason | None = None
@@ -1211,16 +1208,6 @@ class TIMRTracker:
         given = rng.choice(anchored, k_a, replace=replace or anchored < k_a)
         others = anchored + rng.choice(rest, k - k_a, replace=replace or rest < k - k_a)
         return torch.from_numpy(np.concatenate([given, others]))
-
-
-def _toward_aspect(box: np.ndarray, target: np.ndarray, rate: float) -> np.ndarray:
-    """``box`` (cxcywh) with its centre and area, its aspect ratio moved ``rate`` of the way
-    (in log space) towards ``target``'s (``bbox_regression_aspect_feedback``)."""
-    area = box[2] * box[3]
-    log_aspect = np.log(box[2] / box[3])
-    log_aspect += rate * (np.log(target[2] / target[3]) - log_aspect)
-    aspect = np.exp(log_aspect)
-    return np.array([box[0], box[1], np.sqrt(area * aspect), np.sqrt(area / aspect)])
 
 
 def _revisits(box: np.ndarray, visited: list[np.ndarray], sigma: float) -> bool:

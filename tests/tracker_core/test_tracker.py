@@ -655,43 +655,6 @@ def test_box_regression_reports_the_regressed_box(easy, feedback):
         TrackerParams(bbox_regression_samples=-1)
 
 
-@pytest.mark.parametrize("rate", [0.5, 1.0])
-def test_aspect_feedback_moves_only_the_aspect_ratio(easy, rate):
-    """``bbox_regression_aspect_feedback``: the next frame starts from the refined box's
-    centre and area with its aspect ratio ``rate`` of the way to the regressed box's."""
-    params = dataclasses.replace(
-        FAST,
-        init_iterations=10,
-        bbox_regression_samples=300,
-        bbox_regression_aspect_feedback=rate,
-    )
-    setup = create_tracker("mt", None, 0, params)
-    seq = easy.to_sequence()
-    frames = list(track_sequence(setup.tracker, seq, Box.from_xywh(*easy.groundtruth[0]), 0, 8))
-    accepted = [f for f in frames[1:] if not f.failed]
-    assert accepted
-    # where nothing else moved the refined box, it is the last iteration's input
-    plain = [
-        f
-        for f in accepted
-        if f.redetection is None
-        and not f.unconverged
-        and (f.recheck is None or f.recheck.chosen < 0)
-    ]
-    assert plain
-    for f in plain:
-        refined, nxt, reg = f.iterations[-1].box_in, f.tracked_box, f.box
-        assert nxt is not None
-        want = (1 - rate) * np.log(refined[2] / refined[3]) + rate * np.log(reg[2] / reg[3])
-        np.testing.assert_allclose(np.log(nxt[2] / nxt[3]), want, atol=1e-9)
-        np.testing.assert_allclose(nxt[2] * nxt[3], refined[2] * refined[3], rtol=1e-9)
-        np.testing.assert_allclose(nxt[:2], refined[:2])
-    for prev, cur in zip(frames, frames[1:], strict=False):
-        np.testing.assert_array_equal(cur.start_box, prev.next_start)
-    with pytest.raises(ValueError, match="aspect_feedback"):
-        TrackerParams(bbox_regression_aspect_feedback=1.5)
-
-
 def test_motion_prior_starts_the_search_ahead_of_the_last_box(easy):
     """The proposals are drawn around the last box moved by the velocity (candidate 0), the
     last box itself competes (candidate 1); a failed frame forgets the velocity."""
