@@ -85,8 +85,9 @@ class RunCreate(_Strict):
     weights: Annotated[str, Field(max_length=64)] | None = Field(
         None,
         description='"default" (or null: the shipped model), "random" (no offline training '
-        'on the shipped trunk), "random-vggm" / "random-lite0" / "random-lite0-s3" (no offline '
-        "training on that backbone), or the file name of a checkpoint in DATA/weights",
+        'on the shipped trunk), "random-vggm" / "random-lite0" / "random-lite0-s3" / '
+        '"random-lite1" (no offline training on that backbone), or the file name of a '
+        "checkpoint in DATA/weights",
     )
     max_frames: Annotated[int, Field(ge=1, le=10_000_000)] | None = Field(
         None, description="track at most this many frames (the start frame included)"

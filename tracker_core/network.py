@@ -68,8 +68,8 @@ class ModelConfig:
 
     def __post_init__(self) -> None:
         check_backbone(self.backbone)
-        if self.tuned_blocks and self.backbone != "lite0":
-            raise ValueError(f"only the lite0 trunk can be fine-tuned, not {self.backbone!r}")
+        if self.tuned_blocks and BACKBONES[self.backbone] is None:
+            raise ValueError(f"only a Lite trunk can be fine-tuned, not {self.backbone!r}")
 
 
 def local_response_norm(
@@ -149,9 +149,8 @@ class Backbone(nn.Module):
 
 
 def make_backbone(config: ModelConfig) -> Backbone | LiteBackbone:
-    if config.backbone == "vggm":
-        return Backbone(config)
-    return LiteBackbone(BACKBONES[config.backbone], config.tuned_blocks)
+    spec = BACKBONES[config.backbone]
+    return Backbone(config) if spec is None else LiteBackbone(spec, config.tuned_blocks)
 
 
 @functools.cache

@@ -17,6 +17,7 @@ from tracker_core.backbones import (
     LITE_GEOMETRY,
     FeatureMaps,
     LiteBackbone,
+    LiteSpec,
     image_tensor,
     sample_cells,
 )
@@ -24,8 +25,8 @@ from tracker_core.efficientnet import (
     BN_EPS,
     LiteClassifier,
     LiteTrunk,
-    imagenet_lite0_state,
-    lite0_blocks,
+    imagenet_lite_state,
+    lite_blocks,
     normalise,
 )
 from tracker_core.models import load_network, random_checkpoint
@@ -41,23 +42,54 @@ from tracker_core.patches import region_around
 
 @pytest.fixture(scope="module")
 def state() -> dict[str, torch.Tensor]:
-    return imagenet_lite0_state()
+    return imagenet_lite_state()
 
 
 @pytest.fixture(scope="module")
 def lite() -> LiteBackbone:
-    return LiteBackbone((4, 10))
+    return LiteBackbone(lite_spec())
 
 
-def test_lite0_layout_matches_the_state_dict(state: dict[str, torch.Tensor]) -> None:
-    blocks = lite0_blocks()
-    assert len(blocks) == 16
+def lite_spec(name: str = "lite0") -> LiteSpec:
+    spec = BACKBONES[name]
+    assert spec is not None
+    return spec
+
+
+@pytest.mark.parametrize(("variant", "n_blocks"), [("lite0", 16), ("lite1", 21)])
+def test_lite_layout_matches_the_state_dict(variant: str, n_blocks: int) -> None:
+    state = imagenet_lite_state(variant)
+    blocks = lite_blocks(variant)
+    assert len(blocks) == n_blocks
+    assert not any(k.startswith(f"_blocks.{n_blocks}.") for k in state)
     for b in blocks:
         w = state[f"_blocks.{b.index}._project_conv.weight"]
         assert w.shape[:2] == (b.out_channels, b.in_channels * b.expand)
         dw = state[f"_blocks.{b.index}._depthwise_conv.weight"]
         assert dw.shape[-1] == b.kernel
     assert [b.stride for b in blocks].count(2) == 4  # stride 32 with the stem
+
+
+def test_every_lite_backbone_taps_the_ends_of_stages_3_and_5() -> None:
+    """Stride 8 and 16, 40 and 112 channels, each tap the last block of its stage."""
+    for name, spec in BACKBONES.items():
+        if spec is None:
+            continue
+        blocks = lite_blocks(spec.variant)
+        assert len(spec.scales) == len(spec.taps)
+        for tap in spec.taps:
+            assert tap + 1 == len(blocks) or blocks[tap + 1].stage != blocks[tap].stage, name
+        assert [blocks[t].stage for t in spec.taps] == [3, 5][: len(spec.taps)], name
+    lite1 = LiteBackbone(lite_spec("lite1"))
+    assert lite1.trunk.strides == (8, 16)
+    assert lite1.channels == 152
+    maps = lite1.dense_maps(np.full((112, 112, 3), 128, np.uint8)).maps
+    assert [m.shape[1] for m in maps] == [40, 112]
+
+
+def test_an_unknown_variant_is_a_clear_error() -> None:
+    with pytest.raises(ValueError, match="variant"):
+        imagenet_lite_state("lite9")
 
 
 def test_folded_batchnorm_equals_conv_then_batchnorm(state: dict[str, torch.Tensor]) -> None:
@@ -96,7 +128,7 @@ def test_trunk_taps_strides_and_channels(lite: LiteBackbone) -> None:
 @pytest.mark.parametrize("hw", [(240, 208), (100, 100), (336, 288), (208, 256)])
 def test_frozen_trunk_gives_the_eager_maps_bit_for_bit(hw: tuple[int, int]) -> None:
     """dense_maps runs the trunk traced once and frozen: every region size, any order."""
-    lite = LiteBackbone((4, 10))
+    lite = LiteBackbone(lite_spec())
     lite.dense_maps(np.zeros((240, 208, 3), np.uint8))  # traced on another size
     image = np.random.default_rng(hw[0]).integers(0, 256, (*hw, 3), dtype=np.uint8)
     got = lite.dense_maps(image)
@@ -107,7 +139,7 @@ def test_frozen_trunk_gives_the_eager_maps_bit_for_bit(hw: tuple[int, int]) -> N
 
 
 def test_backbone_copies_and_pickles_after_tracing() -> None:
-    lite = LiteBackbone((4,))
+    lite = LiteBackbone(lite_spec("lite0-s3"))
     image = np.random.default_rng(0).integers(0, 256, (112, 112, 3), dtype=np.uint8)
     first = lite.dense_maps(image).maps[0]
     for other in (copy.deepcopy(lite), pickle.loads(pickle.dumps(lite))):
@@ -154,13 +186,13 @@ def test_a_bfloat16_tail_keeps_the_first_map_and_approximates_the_second() -> No
     """bf16_tail: the stride-8 map is the float32 trunk's, bit for bit; the stride-16 map
     (stages 4-5 in bfloat16) is float32 and within a few percent of it."""
     image = np.random.default_rng(0).integers(0, 256, (208, 240, 3), dtype=np.uint8)
-    backbone = LiteBackbone(BACKBONES["lite0"])
+    backbone = LiteBackbone(lite_spec())
     exact, tail = backbone.dense_maps(image), backbone.dense_maps(image, bf16_tail=True)
     assert torch.equal(tail.maps[0], exact.maps[0])
     assert tail.maps[1].dtype == torch.float32 and tail.maps[1].shape == exact.maps[1].shape
     rel = float((tail.maps[1] - exact.maps[1]).norm() / exact.maps[1].norm())
     assert 0.0 < rel < 0.05
-    one = LiteBackbone(BACKBONES["lite0-s3"])  # one tap: no tail, the float32 map
+    one = LiteBackbone(lite_spec("lite0-s3"))  # one tap: no tail, the float32 map
     assert torch.equal(one.dense_maps(image, bf16_tail=True).maps[0], one.dense_maps(image).maps[0])
 
 
@@ -233,7 +265,13 @@ def test_random_weight_names_pick_their_trunk() -> None:
     assert random_backbone("random") == SHIPPED_BACKBONE
     assert random_backbone("random-vggm") == "vggm"
     assert random_backbone("model.pt") is None and random_backbone(None) is None
-    assert set(RANDOM_WEIGHTS) == {"random", "random-vggm", "random-lite0", "random-lite0-s3"}
+    assert set(RANDOM_WEIGHTS) == {
+        "random",
+        "random-vggm",
+        "random-lite0",
+        "random-lite0-s3",
+        "random-lite1",
+    }
     _, ckpt = load_network("random-vggm", "st")
     assert ckpt.config.backbone == "vggm" and ckpt.meta["kind"] == "random-backbone"
     with pytest.raises(ValueError, match="disagree"):
@@ -245,8 +283,8 @@ def test_fine_tuned_blocks_go_in_the_state_and_get_their_own_trace() -> None:
     them is traced apart (the package weights' trace is never reused for it), and weights
     loaded after a first frame are the ones the next frame runs on."""
     image = np.random.default_rng(1).integers(0, 256, (224, 224, 3), dtype=np.uint8)
-    base = LiteBackbone(BACKBONES["lite0"]).dense_maps(image)
-    tuned = LiteBackbone(BACKBONES["lite0"], tuned_blocks=3)
+    base = LiteBackbone(lite_spec()).dense_maps(image)
+    tuned = LiteBackbone(lite_spec(), tuned_blocks=3)
     assert {k.split(".")[2] for k in tuned.state_dict()} == {"8", "9", "10"}  # stage 5
     same = tuned.dense_maps(image)  # ImageNet weights in the tuned blocks: the same maps
     assert torch.equal(same.maps[1], base.maps[1])
@@ -264,14 +302,14 @@ def test_fine_tuned_blocks_go_in_the_state_and_get_their_own_trace() -> None:
     torch.testing.assert_close(eager.maps[0], got.maps[0])
     torch.testing.assert_close(eager.maps[1], got.maps[1])
     # a fresh ImageNet trunk still gets the package weights' maps
-    assert torch.equal(LiteBackbone(BACKBONES["lite0"], 3).dense_maps(image).maps[1], base.maps[1])
+    assert torch.equal(LiteBackbone(lite_spec(), 3).dense_maps(image).maps[1], base.maps[1])
     tail = tuned.dense_maps(image, bf16_tail=True)  # the bfloat16 tail of the tuned weights
     rel = float((tail.maps[1] - got.maps[1]).norm() / got.maps[1].norm())
     assert 0.0 < rel < 0.05
 
 
 def test_a_trainable_tail_has_gradients_under_its_state_names() -> None:
-    tuned = LiteBackbone(BACKBONES["lite0"], tuned_blocks=1)
+    tuned = LiteBackbone(lite_spec(), tuned_blocks=1)
     names = list(tuned.state_dict())
     params = tuned.make_tail_trainable()
     assert len(params) == 6 and list(tuned.state_dict()) == names  # expand/dw/project w, b
@@ -284,8 +322,8 @@ def test_a_trainable_tail_has_gradients_under_its_state_names() -> None:
 
 def test_tuned_blocks_are_checked() -> None:
     with pytest.raises(ValueError, match="0..6"):
-        LiteBackbone(BACKBONES["lite0"], tuned_blocks=7)
+        LiteBackbone(lite_spec(), tuned_blocks=7)
     with pytest.raises(ValueError, match="0..0"):
-        LiteBackbone(BACKBONES["lite0-s3"], tuned_blocks=1)
-    with pytest.raises(ValueError, match="only the lite0 trunk"):
+        LiteBackbone(lite_spec("lite0-s3"), tuned_blocks=1)
+    with pytest.raises(ValueError, match="only a Lite trunk"):
         ModelConfig(backbone="vggm", tuned_blocks=1)
