@@ -42,7 +42,7 @@ SHIPPED_WEIGHTS: dict[Mode, Path] = {
     "st": WEIGHTS_DIR / "timr_default_st.pt",
 }
 #: The trunk of the shipped models: what ``"random"`` uses unless told otherwise.
-SHIPPED_BACKBONE = "lite0"
+SHIPPED_BACKBONE = "lite1"
 RANDOM_BACKBONE_SEED = 0
 _CALIBRATION_CROPS = 96
 

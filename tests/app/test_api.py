@@ -20,6 +20,7 @@ from tests.app.helpers import (
     wait_for_frames,
 )
 from tracker_core.datasets import read_boxes, read_otb_boxes
+from tracker_core.models import SHIPPED_BACKBONE
 from tracker_core.trace import FrameTrace, TraceHeader
 
 N = 12
@@ -280,4 +281,4 @@ def test_random_weights_run_has_no_offline_training(client, video, media):
     first = json.loads(client.get(f"/api/runs/{run['id']}/trace").text.splitlines()[0])
     model = first["header"]["model"]
     assert model["meta"]["kind"] == "random-head"  # seeded conv4-fc5 over the shipped trunk
-    assert model["config"]["backbone"] == "lite0"
+    assert model["config"]["backbone"] == SHIPPED_BACKBONE == "lite1"

@@ -29,7 +29,12 @@ from tracker_core.efficientnet import (
     lite_blocks,
     normalise,
 )
-from tracker_core.models import load_network, random_checkpoint
+from tracker_core.models import (
+    SHIPPED_BACKBONE,
+    SHIPPED_WEIGHTS,
+    load_network,
+    random_checkpoint,
+)
 from tracker_core.network import (
     ModelConfig,
     TIMRNet,
@@ -260,7 +265,7 @@ def test_random_weights_take_a_backbone_and_checkpoints_refuse_another(tmp_path:
 
 
 def test_random_weight_names_pick_their_trunk() -> None:
-    from tracker_core.models import RANDOM_WEIGHTS, SHIPPED_BACKBONE, random_backbone
+    from tracker_core.models import RANDOM_WEIGHTS, random_backbone
 
     assert random_backbone("random") == SHIPPED_BACKBONE
     assert random_backbone("random-vggm") == "vggm"
@@ -327,3 +332,12 @@ def test_tuned_blocks_are_checked() -> None:
         LiteBackbone(lite_spec("lite0-s3"), tuned_blocks=1)
     with pytest.raises(ValueError, match="only a Lite trunk"):
         ModelConfig(backbone="vggm", tuned_blocks=1)
+
+
+def test_both_shipped_models_run_the_shipped_trunk() -> None:
+    """``--weights random`` means "the shipped trunk, untrained heads": both shipped models
+    (MT and ST) are on that trunk, with its stage 5 fine-tuned."""
+    for path in SHIPPED_WEIGHTS.values():
+        config = load_checkpoint(path).config
+        assert config.backbone == SHIPPED_BACKBONE
+        assert config.tuned_blocks == 4  # lite1's stage 5
