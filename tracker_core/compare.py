@@ -66,18 +66,11 @@ class PairedMean:
         return self.b - self.a
 
 
-@dataclass(frozen=True, slots=True)
-class Comparison:
-    tracker_a: str
-    tracker_b: str
-    sequences: tuple[PairedMean, ...]
+class _SeedMeans:
+    """The means over seeds of a comparison's per-seed figures (``seeds``)."""
+
+    __slots__ = ()
     seeds: tuple[PairedMean, ...]
-    ci: tuple[float, float]  # 95 % bootstrap interval of the mean difference (B - A)
-    gains: int  # units where B is ahead by >= flip
-    losses: int  # units where B is behind by >= flip
-    flip: float
-    unpaired: int  # units in only one of the two summaries (left out)
-    repeated: str | None = None  # "A" or "B": the side whose single runs pair with every seed
 
     @property
     def mean_a(self) -> float:
@@ -90,6 +83,20 @@ class Comparison:
     @property
     def diff(self) -> float:
         return self.mean_b - self.mean_a
+
+
+@dataclass(frozen=True, slots=True)
+class Comparison(_SeedMeans):
+    tracker_a: str
+    tracker_b: str
+    sequences: tuple[PairedMean, ...]
+    seeds: tuple[PairedMean, ...]
+    ci: tuple[float, float]  # 95 % bootstrap interval of the mean difference (B - A)
+    gains: int  # units where B is ahead by >= flip
+    losses: int  # units where B is behind by >= flip
+    flip: float
+    unpaired: int  # units in only one of the two summaries (left out)
+    repeated: str | None = None  # "A" or "B": the side whose single runs pair with every seed
 
     @property
     def seeds_ahead(self) -> int:
@@ -248,7 +255,7 @@ def _repeat(single: Units, other: Units) -> Units:
 
 
 @dataclass(frozen=True, slots=True)
-class EffortComparison:
+class EffortComparison(_SeedMeans):
     """Two annotation-effort results paired run by run. ``sequences`` hold each sequence's
     corrections per 100 frames (mean over its seeds), ``seeds`` each seed's over all paired
     sequences (frame-weighted), ``frames`` each paired sequence's length (as ``sequences``)."""
@@ -263,19 +270,6 @@ class EffortComparison:
     more: int  # runs where B needs >= flip corrections more
     flip: float  # corrections
     unpaired: int  # runs in only one of the two (left out)
-
-    @property
-    def mean_a(self) -> float:
-        """A's corrections per 100 frames over all paired sequences, mean over seeds."""
-        return float(np.mean([s.a for s in self.seeds]))
-
-    @property
-    def mean_b(self) -> float:
-        return float(np.mean([s.b for s in self.seeds]))
-
-    @property
-    def diff(self) -> float:
-        return self.mean_b - self.mean_a
 
     @property
     def seeds_fewer(self) -> int:
