@@ -182,13 +182,18 @@ def test_a_rejected_box_leads_the_first_frames_negatives(seq):
 
 
 def _assert_leads(negatives: torch.Tensor, feats: torch.Tensor) -> None:
-    """The first negative is the rejected box (read from a region of its own, so its cells
-    are resampled a little differently from the tracker's own read of that box): the most
-    similar of all to ``feats``."""
+    """The rejected box and the boxes overlapping it lead the negatives: the first is the
+    box itself (read from a region of its own, so its cells are resampled a little
+    differently from the tracker's own read of that box), and the most similar of all to
+    ``feats`` is one of the ``rejected_negatives`` that follow it, far more similar on
+    average than the others (a neighbour may match the resampled read better than the box
+    itself does: on the Lite1 trunk one does, 0.92 against 0.91)."""
+    n = PARAMS.rejected_negatives
     cos = torch.nn.functional.cosine_similarity(
         negatives.float().flatten(1), feats.flatten()[None], dim=1
     )
-    assert int(cos.argmax()) == 0 and float(cos[0]) > 0.8, cos[:5]
+    assert int(cos.argmax()) < n and float(cos[0]) > 0.8, cos[:5]
+    assert float(cos[:n].mean()) > float(cos[n:].mean()) + 0.3, (cos[:n].mean(), cos[n:].mean())
 
 
 def _features_of(tracker: TIMRTracker, frame: np.ndarray, box: Box) -> torch.Tensor:
