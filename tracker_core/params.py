@@ -66,14 +66,6 @@ class TrackerParams:
     # Above ``confidence_threshold``: off. Cross-validated on data/train (round 16): 0.3
     # level with the default on 6 seeds, 0.1 behind (it follows distractors); off.
     lost_follow: float = 1.0
-    # ours (issue 12 round 18): a frame still lost after re-detection moves the held box
-    # by the target's velocity (``motion_prior``'s, measured on accepted frames) times
-    # this, and keeps that much of the velocity for the next failed frame, so a streak
-    # coasts at most velocity x d / (1 - d) from where the track was lost; an accepted
-    # frame measures its step from the coasted centre. The annotation workflow's
-    # corrections included a held box with the target moving on in 82 of 255 (data/eval,
-    # sixth session). 0: hold the box (py-MDNet), the default.
-    lost_coast: float = 0.0
     # --- candidate proposals before refining (ours, issue 12; 0 = the thesis: refine from
     # the last box; 4 held-out data/train sequences, full length, random-head lite0
     # network, seed 0: AUC 0.501 without, 0.560 with 64, see docs/results.md). The
@@ -330,8 +322,6 @@ class TrackerParams:
             raise ValueError("candidate_size_anchor must be in [0, 1]")
         if self.motion_prior < 0 or not 0.0 < self.motion_smoothing <= 1.0:
             raise ValueError("motion_prior must be >= 0 and motion_smoothing in (0, 1]")
-        if not 0.0 <= self.lost_coast < 1.0:
-            raise ValueError("lost_coast must be in [0, 1)")
         if self.init_wide_negatives < 0:
             raise ValueError("init_wide_negatives must be >= 0")
         if self.rejected_negatives < 0:

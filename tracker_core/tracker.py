@@ -526,7 +526,7 @@ class TIMRTracker:
         ff = _FrameFeatures(img, start, [])
         proposals = None
         t0 = time.perf_counter()
-        refine_from = predicted = self._moved(start, p.motion_prior)
+        refine_from = predicted = self._predicted(start)
         if p.proposals:
             proposals = self._propose(ff, refine_from, start)
             refine_from = proposals.candidates[proposals.chosen]
@@ -567,7 +567,7 @@ class TIMRTracker:
             if best_conf > conf:
                 box, conf = best, best_conf
             if conf <= p.confidence_threshold and conf < p.lost_follow:
-                box = self._moved(start, p.lost_coast)  # still lost: keep the last box (py-MDNet)
+                box = start  # still lost: keep the last estimate (py-MDNet)
             else:
                 self._trans = p.candidate_trans
         t_redetect = time.perf_counter() - t0 - (ff.seconds - feat_before)
@@ -769,26 +769,20 @@ class TIMRTracker:
             self._typical = np.median(np.array(self._sizes), axis=0)
         return self._typical
 
-    def _moved(self, last: np.ndarray, share: float) -> np.ndarray:
-        """The last box moved by ``share`` of the velocity (the last box itself when the
-        share is 0 or the velocity unknown): where a frame's search starts
-        (``motion_prior``) and where a lost frame's box goes (``lost_coast``)."""
-        if not share or not self._velocity.any():
+    def _predicted(self, last: np.ndarray) -> np.ndarray:
+        """Where this frame's search starts: the last box moved by ``motion_prior`` of the
+        velocity (the last box itself when the prior is off or the velocity unknown)."""
+        if not self.params.motion_prior or not self._velocity.any():
             return last
         moved = last.copy()
-        moved[:2] += share * self._velocity
+        moved[:2] += self.params.motion_prior * self._velocity
         w, h = self._frame_size
         return clip_cxcywh(moved, w, h)[0]
 
     def _follow(self, box: np.ndarray, failed: bool, redetected: bool) -> None:
         """Update the velocity with an accepted frame's step. A frame whose refinement
-        failed forgets it: a re-detected box's jump is no motion, a held box none; a
-        coasted box (``lost_coast``) keeps that share of it, measured on from there."""
+        failed forgets it: a re-detected box's jump is no motion, a held box none."""
         p = self.params
-        if failed and p.lost_coast and self._last_centre is not None:
-            self._velocity *= p.lost_coast
-            self._last_centre = box[:2].copy()
-            return
         if failed or redetected:
             self._velocity[:] = 0.0
             self._last_centre = None if failed else box[:2].copy()

@@ -171,49 +171,6 @@ def test_a_lost_frame_moves_to_its_best_scored_box_with_lost_follow(easy, monkey
     np.testing.assert_array_equal(tracker.box.to_array(), ft.box)  # the next frame starts here
 
 
-def test_a_lost_streak_coasts_on_the_velocity_with_lost_coast(easy, monkeypatch):
-    """Each lost frame moves the held box by lost_coast of the velocity and keeps that
-    share of it; an accepted frame then measures its step from the coasted centre."""
-    params = dataclasses.replace(FAST, init_iterations=3, update_lag=0, lost_coast=0.5)
-    tracker = create_tracker("mt", None, 0, params).tracker
-    tracker.initialize(easy.frames[0], Box.from_xywh(*easy.groundtruth[0]))
-    tracker._velocity = np.array([8.0, -4.0])
-    tracker._last_centre = tracker._box[:2].copy()
-    refine = tracker._refine
-    monkeypatch.setattr(tracker, "_redetect", _hopeless_redetect(tracker._redetect))
-
-    def hopeless(ff, start):
-        iterations, _, _, unconverged = refine(ff, start)
-        return iterations, start, 0.0, unconverged
-
-    monkeypatch.setattr(tracker, "_refine", hopeless)
-    first = tracker.track(_noise(easy.frames[0]), 1)
-    second = tracker.track(_noise(easy.frames[0], 2), 2)
-    assert first.failed and second.failed
-    np.testing.assert_allclose(first.box, first.start_box + [4.0, -2.0, 0.0, 0.0])
-    np.testing.assert_allclose(second.box, first.box + [2.0, -1.0, 0.0, 0.0])
-    np.testing.assert_allclose(tracker._velocity, [2.0, -1.0])
-    np.testing.assert_array_equal(tracker._last_centre, second.box[:2])
-    off = dataclasses.replace(params, lost_coast=0.0)
-    tracker.params = off  # off: the box is held and the velocity forgotten (py-MDNet)
-    held = tracker.track(_noise(easy.frames[0], 3), 3)
-    np.testing.assert_array_equal(held.box, held.start_box)
-    assert not tracker._velocity.any() and tracker._last_centre is None
-    with pytest.raises(ValueError, match="lost_coast"):
-        TrackerParams(lost_coast=1.0)
-
-
-def _hopeless_redetect(redetect):
-    """Re-detection as it runs, with every candidate's score set to 0 (nothing is found)."""
-
-    def run(ff, around):
-        found = redetect(ff, around)
-        found.scores[:] = 0.0
-        return found
-
-    return run
-
-
 def test_st_mode_uses_eleven_actions(runs):
     for f in runs["st"][1:]:
         for it in f.iterations:
