@@ -176,6 +176,9 @@ def frame_text(
         if ft.predicted_box is not None:
             dx, dy = ft.predicted_box[:2] - ft.start_box[:2]
             lines.append(f"search started {dx:+.1f}, {dy:+.1f} px from the last box (motion)")
+        lost_dx, lost_dy = ft.box[:2] - ft.start_box[:2]
+        if ft.failed and (lost_dx or lost_dy):  # lost_follow: not held
+            lines.append(f"lost: the box moved {lost_dx:+.1f}, {lost_dy:+.1f} px from the last one")
         if view is not None:
             pairs = zip(view.groups, view.chosen_names, strict=True)
             chosen = ", ".join(f"{g}={a}" for g, a in pairs)

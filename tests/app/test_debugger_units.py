@@ -264,6 +264,16 @@ def test_frame_text_names_the_motion_prior_s_search_start():
     assert "search started +3.2, -1.5 px from the last box (motion)" in text
 
 
+def test_frame_text_says_where_a_lost_frame_s_box_went():
+    ft = crafted_frames()[2]
+    s = SimpleNamespace(trace=object(), iteration_shown=None)
+    held = dataclasses.replace(ft, failed=True, box=ft.start_box.copy())
+    assert "lost:" not in frame_text(s, held, None, None, None)  # type: ignore[arg-type]
+    followed = dataclasses.replace(held, box=ft.start_box + np.array([4.0, -2.5, 0, 0]))
+    text = frame_text(s, followed, None, None, None)  # type: ignore[arg-type]
+    assert "lost: the box moved +4.0, -2.5 px from the last one" in text
+
+
 def test_frame_text_says_what_the_reference_model_and_its_recheck_did():
     from tracker_core.trace import RecheckTrace
 
