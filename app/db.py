@@ -15,7 +15,10 @@ from collections.abc import Iterator
 from contextlib import contextmanager
 from dataclasses import dataclass, fields, replace
 from pathlib import Path
-from typing import Any, Literal
+from typing import TYPE_CHECKING, Any, Literal
+
+if TYPE_CHECKING:
+    from tracker_core.params import ParamValue
 
 RunStatus = Literal["queued", "running", "done", "failed", "cancelled", "interrupted"]
 #: A video is ``processing`` from the moment its bytes are on disk until decoded and
@@ -174,6 +177,9 @@ _ANNOTATION_MIGRATIONS = {
     ("run_options", "rejected"): (
         "ALTER TABLE run_options ADD COLUMN rejected TEXT NOT NULL DEFAULT '[]'"
     ),
+    ("run_options", "params"): (
+        "ALTER TABLE run_options ADD COLUMN params TEXT NOT NULL DEFAULT '{}'"
+    ),
 }
 
 
@@ -185,7 +191,8 @@ CREATE TABLE IF NOT EXISTS run_options (
     run_id TEXT PRIMARY KEY REFERENCES runs(id) ON DELETE CASCADE,
     tracker TEXT NOT NULL,
     direction TEXT NOT NULL CHECK (direction IN ('forward', 'backward')),
-    rejected TEXT NOT NULL DEFAULT '[]'
+    rejected TEXT NOT NULL DEFAULT '[]',
+    params TEXT NOT NULL DEFAULT '{}'
 );
 CREATE TABLE IF NOT EXISTS annotation_workflows (
     video_id TEXT PRIMARY KEY REFERENCES videos(id) ON DELETE CASCADE,
@@ -232,6 +239,11 @@ XYWH = tuple[float, float, float, float]
 #: fewer corrections in bench/annotation_effort.py (segments, seed 0; docs/results.md).
 LEARN_KEYFRAMES = 4
 MAX_LEARN_KEYFRAMES = 16
+#: A run's TrackerParams overrides (``RunOptions.params``): at most this many, each number
+#: at most this large in magnitude (a typo such as n_candidates=10**9 would take the
+#: worker's memory instead of failing).
+MAX_PARAMS = 64
+MAX_PARAM_MAGNITUDE = 1_000_000
 #: Whether new workflows interpolate a segment's frames where no pass is to be trusted
 #: (:func:`app.annotation.merge.bridge_untrusted`). Off: it saved no correction on
 #: data/train and cost some on data/eval (bench/annotation_effort.py; docs/results.md,
@@ -253,6 +265,8 @@ class RunOptions:
     # (frame, box): the wrong boxes the keyframes on its start frame and on ``keyframes``
     # replaced (AnnotationRecord.rejected), learnt as negatives of those frames
     rejected: tuple[tuple[int, XYWH], ...] = ()
+    # (name, value): TrackerParams overrides it tracks with (on the server's defaults), sorted
+    params: tuple[tuple[str, ParamValue], ...] = ()
 
 
 @dataclass(frozen=True, slots=True)
@@ -312,13 +326,14 @@ class AnnotationStoreMixin:
     def put_run_options(self, options: RunOptions) -> None:
         with self._tx() as c:
             c.execute(
-                "INSERT OR REPLACE INTO run_options (run_id, tracker, direction, rejected) "
-                "VALUES (?, ?, ?, ?)",
+                "INSERT OR REPLACE INTO run_options "
+                "(run_id, tracker, direction, rejected, params) VALUES (?, ?, ?, ?, ?)",
                 (
                     options.run_id,
                     options.tracker,
                     options.direction,
                     json.dumps([[f, *box] for f, box in options.rejected]),
+                    json.dumps(dict(options.params)),
                 ),
             )
             c.execute("DELETE FROM run_keyframes WHERE run_id = ?", (options.run_id,))
@@ -337,7 +352,8 @@ class AnnotationStoreMixin:
         rejected = tuple(
             (int(r[0]), tuple(float(v) for v in r[1:5])) for r in json.loads(row.pop("rejected"))
         )
-        options = RunOptions(**row, rejected=rejected)  # type: ignore[arg-type]
+        params = tuple(sorted(json.loads(row.pop("params")).items()))
+        options = RunOptions(**row, rejected=rejected, params=params)  # type: ignore[arg-type]
         keys = self._query("SELECT * FROM run_keyframes WHERE run_id = ?", (run_id,))
         if not keys:
             return options

@@ -43,6 +43,7 @@ from tracker_core.actions import Mode
 from tracker_core.boxes import Box
 from tracker_core.datasets import Sequence, write_otb_boxes
 from tracker_core.models import RANDOM_WEIGHTS
+from tracker_core.params import FIXED_FIELDS, TrackerParams, with_changes
 from tracker_core.peers import SingleObjectTracker, make_peer
 from tracker_core.runner import create_tracker, trace_header
 from tracker_core.trace import FrameTrace, Timings, TraceHeader, TraceWriter
@@ -423,11 +424,18 @@ def _make_stepper(
         source += " (backward)"
     if options.tracker in ("timr-mt", "timr-st"):
         mode: Mode = "mt" if options.tracker == "timr-mt" else "st"
-        setup = create_tracker(mode, weights, run.seed, settings.tracker_params)
+        params = settings.tracker_params or TrackerParams()
+        if options.params:  # checked when queued (app.runs_service.check_params)
+            params = with_changes(params, dict(options.params), FIXED_FIELDS)
+        setup = create_tracker(mode, weights, run.seed, params)
         header = trace_header(setup, source, run.start_frame)
         if options.keyframes:  # what it learns from besides its start, nearest first
             keys = [{"frame": f, "box": list(b)} for f, b in options.keyframes]
             header = dataclasses.replace(header, model={**header.model, "keyframes": keys})
+        if options.params:  # the run's own overrides (the header's params: all of them)
+            header = dataclasses.replace(
+                header, model={**header.model, "overrides": dict(options.params)}
+            )
         if options.rejected:  # the wrong boxes it learns as negatives
             rejected = [{"frame": f, "box": list(b)} for f, b in options.rejected]
             header = dataclasses.replace(header, model={**header.model, "rejected": rejected})

@@ -5,12 +5,14 @@ bad input raises :class:`~app.errors.ApiError`."""
 from __future__ import annotations
 
 import time
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from typing import Literal
 
 from app.annotation.merge import iou
 from app.db import (
     LEARN_KEYFRAMES,
+    MAX_PARAM_MAGNITUDE,
+    MAX_PARAMS,
     XYWH,
     AnnotationRecord,
     Direction,
@@ -25,6 +27,7 @@ from app.storage import new_id
 from app.tracks import traced_boxes
 from app.validation import check_box, check_frame, require_run, require_video
 from tracker_core.models import RANDOM_WEIGHTS
+from tracker_core.params import FIXED_FIELDS, ParamValue, TrackerParams, with_changes
 
 #: Runs that may wait in the queue at once (more: 429).
 MAX_QUEUED = 100
@@ -32,6 +35,7 @@ MAX_QUEUED = 100
 #: this (the tracker's own negatives' IoU, ``TrackerParams.negative_iou``): a box that
 #: overlaps more was near the target, not on something else.
 REJECT_IOU = 0.3
+Params = tuple[tuple[str, ParamValue], ...]
 
 
 def check_weights(services: Services, name: str | None) -> str:
@@ -42,6 +46,30 @@ def check_weights(services: Services, name: str | None) -> str:
     if services.data.weights_path(name) is None:
         raise ApiError(422, f"unknown weights {name!r}: put checkpoints in DATA/weights")
     return name
+
+
+def check_params(
+    services: Services, params: Mapping[str, object] | None, tracker: Tracker | None
+) -> Params:
+    """A run's ``TrackerParams`` overrides, checked against the server's defaults
+    (``Settings.tracker_params``), sorted by name; 422 naming the field otherwise. The
+    mode comes from the run, and CSRT takes none."""
+    if not params:
+        return ()
+    if tracker == "csrt":
+        raise ApiError(422, "params: CSRT takes no TIMR parameters")
+    if len(params) > MAX_PARAMS:
+        raise ApiError(422, f"params: at most {MAX_PARAMS} overrides")
+    for key, value in params.items():
+        number = isinstance(value, int | float) and not isinstance(value, bool)
+        if number and abs(value) > MAX_PARAM_MAGNITUDE:  # type: ignore[arg-type]
+            raise ApiError(422, f"params: {key}={value} is beyond +-{MAX_PARAM_MAGNITUDE}")
+    base = services.settings.tracker_params or TrackerParams()
+    try:
+        checked = with_changes(base, params, FIXED_FIELDS)
+    except ValueError as e:
+        raise ApiError(422, f"params: {e}") from None
+    return tuple(sorted((k, getattr(checked, k)) for k in params))
 
 
 def queue_run(
@@ -59,12 +87,14 @@ def queue_run(
     learn_keyframes: int = LEARN_KEYFRAMES,
     keyframes: tuple[tuple[int, XYWH], ...] | None = None,
     rejected: tuple[tuple[int, XYWH], ...] | None = None,
+    params: Params = (),
 ) -> RunRecord:
     """Insert a queued run and hand it to the workers (on the event loop). ``tracker``
-    (None: TIMR in ``mode``), ``direction`` and the keyframes a TIMR run learns from
-    (``keyframes``, or :func:`nearest_keyframes` up to ``learn_keyframes``) and the boxes
+    (None: TIMR in ``mode``), ``direction``, the keyframes a TIMR run learns from
+    (``keyframes``, or :func:`nearest_keyframes` up to ``learn_keyframes``), the boxes
     the keyframes on those frames and its start frame rejected (``rejected``, or those
-    stored with the annotations now) go to the run's options row."""
+    stored with the annotations now) and its parameter overrides (``params``, checked by
+    :func:`check_params`) go to the run's options row."""
     if services.store.count_runs("queued") >= MAX_QUEUED:
         raise ApiError(429, f"{MAX_QUEUED} runs are already queued; wait or cancel some")
     run = RunRecord(
@@ -110,7 +140,7 @@ def queue_run(
             )
         )
     services.store.put_run_options(
-        RunOptions(run.id, tracker, direction, learn_keyframes, keys, negatives)
+        RunOptions(run.id, tracker, direction, learn_keyframes, keys, negatives, params)
     )
     services.hub.open(run.id)
     services.runs.submit(run.id)
@@ -152,13 +182,16 @@ def start_run(
     tracker: Tracker | None = None,
     direction: Direction = "forward",
     learn_keyframes: int = LEARN_KEYFRAMES,
+    params: Mapping[str, object] | None = None,
 ) -> RunRecord:
     """Validate and queue a run (``POST /api/runs``; the viser debugger calls it too).
     Call on the event loop; raises :class:`ApiError` for bad input. A ``timr-*`` tracker
-    sets the mode; a backward run tracks from ``start_frame`` down to frame 0."""
+    sets the mode; a backward run tracks from ``start_frame`` down to frame 0; ``params``
+    overrides the server's tracker parameters for this run (and its corrections)."""
     video = require_video(services, video_id)
     check_frame(start_frame, video, "start_frame")
     checked = check_box(box, video)
+    overrides = check_params(services, params, tracker)
     if tracker in ("timr-mt", "timr-st"):
         mode = "mt" if tracker == "timr-mt" else "st"
     total = video.frames - start_frame if direction == "forward" else start_frame + 1
@@ -178,6 +211,7 @@ def start_run(
         tracker,
         direction,
         learn_keyframes,
+        params=overrides,
     )
 
 
@@ -197,6 +231,7 @@ def correct(services: Services, run_id: str, frame: int, box: Sequence[float]) -
     options = services.store.get_run_options(run.id)
     tracker = None if options is None else options.tracker
     learn = LEARN_KEYFRAMES if options is None else options.learn_keyframes
+    params = () if options is None else options.params
     direction: Direction
     if options is not None and options.direction == "backward":
         direction = "backward"
@@ -218,4 +253,5 @@ def correct(services: Services, run_id: str, frame: int, box: Sequence[float]) -
         tracker,
         direction,
         learn,
+        params=params,
     )

@@ -5,12 +5,13 @@ from __future__ import annotations
 
 from typing import Annotated, Literal
 
-from pydantic import BaseModel, ConfigDict, Field
+from pydantic import BaseModel, ConfigDict, Field, StrictBool, StrictFloat, StrictInt, StrictStr
 
 from app.db import (
     FALLBACK,
     LEARN_KEYFRAMES,
     MAX_LEARN_KEYFRAMES,
+    MAX_PARAMS,
     AnnotationRecord,
     RunOptions,
     RunRecord,
@@ -34,6 +35,17 @@ FrameIndex = Annotated[int, Field(ge=0, le=10_000_000)]
 Seed = Annotated[int, Field(ge=0, le=2**32 - 1)]
 LearnKeyframes = Annotated[int, Field(ge=0, le=MAX_LEARN_KEYFRAMES)] | None
 TrackerName = Literal["timr-mt", "timr-st", "csrt"]
+ParamScalar = StrictBool | StrictInt | StrictFloat | Annotated[StrictStr, Field(max_length=32)]
+ParamsIn = Annotated[
+    dict[Annotated[str, Field(max_length=64)], ParamScalar],
+    Field(
+        max_length=MAX_PARAMS,
+        description="TrackerParams overrides for this run, on the server's defaults "
+        '(tracker_core/params.py), e.g. {"lost_follow": 0.3, "proposals": 32}; corrections '
+        "of the run inherit them; unknown names, wrong types and out-of-range values: 422",
+        examples=[{"lost_follow": 0.3}],
+    ),
+]
 MergeName = Literal["crossfade", "switch", "nearest", "confidence", "forward"]
 
 
@@ -108,6 +120,13 @@ class RunCreate(_Strict):
         f"nearest to start_frame) besides its start; 0: off; null: {LEARN_KEYFRAMES}. "
         "Corrections of the run inherit it; CSRT ignores it",
     )
+    params: ParamsIn | None = None
+
+
+class RerunIn(_Strict):
+    params: ParamsIn | None = Field(
+        None, description="replace the run's overrides (null: keep them; {}: none)"
+    )
 
 
 class GroundTruthScores(BaseModel):
@@ -148,6 +167,10 @@ class RunOut(BaseModel):
         default_factory=list,
         description="the user keyframes (frames) it learns from when it starts, nearest first",
     )
+    params: dict[str, bool | int | float | str] = Field(
+        default_factory=dict,
+        description="its TrackerParams overrides (empty: the server's defaults)",
+    )
     created_at: float
     started_at: float | None
     finished_at: float | None
@@ -165,6 +188,7 @@ class RunOut(BaseModel):
         if options is not None:
             out.learn_keyframes = options.learn_keyframes
             out.learnt_keyframes = [f for f, _ in options.keyframes]
+            out.params = dict(options.params)
         if options is not None and options.direction == "backward":
             out.direction = "backward"
             out.end_frame = r.start_frame - r.frames_total  # one before the last frame

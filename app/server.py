@@ -2,6 +2,7 @@
 
     timr serve [--host 127.0.0.1] [--port 8000] [--data-dir DIR] [--token TOKEN]
                [--max-upload-mb 500] [--concurrency 1] [--torch-threads N] [--no-demo]
+               [--set KEY=VALUE ...]
 
 The ``timr`` CLI (app.cli, the composition root) imports this module only when ``serve`` is
 asked for, so ``timr track/eval/train`` start without the web stack: it calls
@@ -53,11 +54,24 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         help="torch threads (default: (cores - 1) / concurrency, at least 1)",
     )
     parser.add_argument("--no-demo", action="store_true", help="do not seed the demo video")
+    parser.add_argument(
+        "--set",
+        action="append",
+        default=[],
+        metavar="KEY=VALUE",
+        help="a TIMR tracker parameter (tracker_core.params.TrackerParams) for every run of "
+        "this server; a run's own params override it; repeatable",
+    )
     parser.add_argument("--log-level", default="info", choices=["debug", "info", "warning"])
 
 
 def settings_from_args(args: argparse.Namespace) -> Settings:
+    """The settings the arguments ask for; ValueError for any it refuses."""
+    from tracker_core.params import FIXED_FIELDS, TrackerParams, parse_overrides, with_changes
 
+    params = None
+    if args.set:
+        params = with_changes(TrackerParams(), parse_overrides(args.set), FIXED_FIELDS)
     token = args.token or os.environ.get("TIMR_TOKEN") or None
     return Settings(
         data_dir=args.data_dir or default_data_dir(),
@@ -68,6 +82,7 @@ def settings_from_args(args: argparse.Namespace) -> Settings:
         concurrency=args.concurrency,
         torch_threads=args.torch_threads or auto_torch_threads(args.concurrency),
         seed_demo=not args.no_demo,
+        tracker_params=params,
     )
 
 

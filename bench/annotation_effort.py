@@ -81,7 +81,7 @@ sys.path.insert(0, str(ROOT))
 from bench._server import Server  # noqa: E402
 from tests.clips import FAST_PARAMS  # noqa: E402
 from tracker_core.datasets import ImageFolderFrames, Sequence, find_sequences  # noqa: E402
-from tracker_core.params import TrackerParams, with_overrides  # noqa: E402
+from tracker_core.params import TrackerParams, parse_overrides, with_changes  # noqa: E402
 
 WORKFLOWS = ("forward", "segments", "interpolate", "csrt", "review")
 DETERMINISTIC = ("interpolate", "csrt")
@@ -121,10 +121,10 @@ def own_server(
 
 def tracker_overrides(items: list[str]) -> dict[str, Any]:
     """``--set KEY=VALUE`` items -> the TrackerParams fields they change, typed and checked
-    (``tracker_core.params.with_overrides``), in the order given."""
-    params = with_overrides(TrackerParams(), items)
-    keys = dict.fromkeys(item.partition("=")[0].strip().replace("-", "_") for item in items)
-    return {k: getattr(params, k) for k in keys}
+    (``tracker_core.params.parse_overrides``, ranges too), in the order given."""
+    changes = parse_overrides(items)
+    with_changes(TrackerParams(), changes)
+    return changes
 
 
 def iou(a: Any, b: Any) -> float:

@@ -12,6 +12,9 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import difflib
+import math
+from collections.abc import Mapping
 from dataclasses import dataclass
 
 from tracker_core.actions import SIGMA, Mode
@@ -391,21 +394,26 @@ def resolve_precision(params: TrackerParams) -> TrackerParams:
     return dataclasses.replace(params, bfloat16=bfloat16, trunk_bfloat16=trunk)
 
 
-def with_overrides(params: TrackerParams, items: list[str] | tuple[str, ...]) -> TrackerParams:
-    """``params`` with ``KEY=VALUE`` overrides (``timr track/eval --set``), typed by the field.
+#: A parameter's value as JSON and ``--set`` carry it.
+ParamValue = bool | int | float | str
+#: Fields a run's overrides may not set: the mode comes from the run (its tracker).
+FIXED_FIELDS = frozenset({"mode"})
 
-    Raises ValueError naming the known fields for an unknown key or a value of the wrong type.
-    """
-    fields = {f.name: f for f in dataclasses.fields(TrackerParams)}
-    changes: dict[str, object] = {}
+
+def parse_overrides(items: list[str] | tuple[str, ...]) -> dict[str, ParamValue]:
+    """``KEY=VALUE`` items (``--set``), each value typed by its field's default: bool from
+    true/false/1/0, int, float or text. Raises ValueError for an unknown key or a value of
+    the wrong type."""
+    defaults = TrackerParams()
+    changes: dict[str, ParamValue] = {}
     for item in items:
         key, sep, text = item.partition("=")
         key = key.strip().replace("-", "_")
-        if not sep or key not in fields:
-            raise ValueError(
-                f"--set {item!r}: expected KEY=VALUE with KEY one of {', '.join(sorted(fields))}"
-            )
-        current = getattr(params, key)
+        if not sep:
+            raise ValueError(f"--set {item!r}: expected KEY=VALUE")
+        if key not in _names():
+            raise ValueError(f"--set {item!r}: {_unknown(key)}")
+        current, text = getattr(defaults, key), text.strip()
         try:
             if isinstance(current, bool):
                 if text.lower() not in ("true", "false", "1", "0"):
@@ -418,8 +426,67 @@ def with_overrides(params: TrackerParams, items: list[str] | tuple[str, ...]) ->
             else:
                 changes[key] = text
         except ValueError:
-            raise ValueError(f"--set {item!r}: {key} takes a {type(current).__name__}") from None
-    return dataclasses.replace(params, **changes)  # type: ignore[arg-type]
+            raise ValueError(f"--set {item!r}: {key} takes {_kind(current)}") from None
+    return changes
+
+
+def _kind(value: object) -> str:
+    return {bool: "true or false", int: "an integer", float: "a number"}.get(
+        type(value), "a string"
+    )
+
+
+def _unknown(key: str, fixed: frozenset[str] = frozenset()) -> str:
+    """The error for an unknown name: the closest known one, else all of them."""
+    names = _names(fixed)
+    close = difflib.get_close_matches(key, names, n=1)
+    if close:
+        return f"unknown tracker parameter {key!r} (did you mean {close[0]}?)"
+    return f"unknown tracker parameter {key!r}; known: {', '.join(names)}"
+
+
+def _names(exclude: frozenset[str] = frozenset()) -> list[str]:
+    return sorted(f.name for f in dataclasses.fields(TrackerParams) if f.name not in exclude)
+
+
+def with_changes(
+    params: TrackerParams, changes: Mapping[str, object], fixed: frozenset[str] = frozenset()
+) -> TrackerParams:
+    """``params`` with ``changes`` (values as JSON decodes them) applied, checked field by
+    field: a field's name outside ``fixed``, the field's type (an int is a float too, a
+    bool is never a number, a float is finite) and the ranges ``TrackerParams`` checks.
+    Raises ValueError naming the offending field."""
+    typed: dict[str, ParamValue] = {}
+    names = set(_names())
+    for key, value in changes.items():
+        if key in fixed:
+            raise ValueError(f"{key} is the run's own setting, not a parameter to change")
+        if key not in names:
+            raise ValueError(_unknown(key, fixed))
+        current = getattr(params, key)
+        if isinstance(current, bool):
+            ok = isinstance(value, bool)
+        elif isinstance(current, int):
+            ok = isinstance(value, int) and not isinstance(value, bool)
+        elif isinstance(current, float):
+            ok = isinstance(value, int | float) and not isinstance(value, bool)
+            ok = ok and math.isfinite(value)  # type: ignore[arg-type]
+            value = float(value) if ok else value  # type: ignore[arg-type]
+        else:
+            ok = isinstance(value, str)
+        if not ok:
+            raise ValueError(f"{key} takes {_kind(current)}, got {value!r}")
+        typed[key] = value  # type: ignore[assignment]
+    return dataclasses.replace(params, **typed)  # type: ignore[arg-type]
+
+
+def with_overrides(params: TrackerParams, items: list[str] | tuple[str, ...]) -> TrackerParams:
+    """``params`` with ``KEY=VALUE`` overrides (``timr track/eval --set``), typed by the field.
+
+    Raises ValueError naming the known fields for an unknown key or a value of the wrong type,
+    or the range a value breaks.
+    """
+    return with_changes(params, parse_overrides(items))
 
 
 def add_variant_arguments(

@@ -4,12 +4,14 @@ the backend's event loop (:meth:`app.debugger.host.Host.call`), not HTTP."""
 
 from __future__ import annotations
 
+import functools
 from typing import TYPE_CHECKING
 
 from app.annotation.manager import video_track
 from app.debugger.geometry import XYWH
 from app.errors import ApiError
 from app.tracks import TrackFormat, export
+from tracker_core.params import ParamValue, parse_overrides
 
 if TYPE_CHECKING:
     from app.debugger.session import Session
@@ -34,6 +36,16 @@ def rejection_note(s: Session, frame: int) -> str:
     return "; the box shown there before is rejected: the new passes learn it as a negative"
 
 
+def run_params(text: str) -> dict[str, ParamValue]:
+    """The panel's 'Parameters' field (``KEY=VALUE``, comma-separated, ``--set``'s syntax)
+    -> the run's overrides; 422 naming the bad item."""
+    items = [item.strip() for item in text.split(",") if item.strip()]
+    try:
+        return parse_overrides(items)
+    except ValueError as e:
+        raise ApiError(422, f"Parameters: {e}") from None
+
+
 def start_run(s: Session) -> None:
     """'Start run from this frame' with the selected box and the panel's options."""
     if s.video is None:
@@ -42,10 +54,11 @@ def start_run(s: Session) -> None:
 
     box = require_selection(s)
     panel = s.panel
+    params = run_params(str(panel.params.value))
     max_frames = int(panel.max_frames.value) or None
     weights = None if panel.weights.value == "default" else str(panel.weights.value)
     run = s.host.call(
-        api_start_run,
+        functools.partial(api_start_run, params=params),
         s.services,
         s.video.id,
         box,

@@ -41,6 +41,7 @@ class Panel:
     seed: Any
     weights: Any
     max_frames: Any
+    params: Any  # TrackerParams overrides, "KEY=VALUE, ..." (app.debugger.control.run_params)
     start: Any
     correct_btn: Any
     run_dd: Any
@@ -111,6 +112,12 @@ def build_panel(gui: viser.GuiApi, backend_url: str) -> Panel:
         w["weights"] = gui.add_dropdown("Weights", ("default",))
         w["max_frames"] = gui.add_number(
             "Max frames", 0, min=0, step=1, hint="0: to the end of the video"
+        )
+        w["params"] = gui.add_text(
+            "Parameters",
+            "",
+            hint="tracker parameters for the run, KEY=VALUE, comma-separated "
+            "(e.g. lost_follow=0.3, proposals=32); empty: the server's",
         )
         w["start"] = gui.add_button("Start run from this frame")
         w["correct_btn"] = gui.add_button(

@@ -341,9 +341,12 @@ class Session:
             return
         fps = f" · {run.fps:.1f} fps" if run.fps else ""
         err = f"\n\n{run.error}" if run.error else ""
+        options = self.services.store.get_run_options(run.id)
+        changed = ", ".join(f"{k}={v}" for k, v in options.params) if options else ""
+        params = f"\n\nparameters: `{changed}`" if changed else ""
         self.panel.run_info.content = (
             f"`{run.id}` **{run.status}** · {run.mode.upper()} seed {run.seed} · "
-            f"{run.frames_done}/{run.frames_total} frames{fps}{err}"
+            f"{run.frames_done}/{run.frames_total} frames{fps}{params}{err}"
         )
 
     def _update_links(self) -> None:

@@ -14,8 +14,15 @@ from app.db import LEARN_KEYFRAMES, RESUMABLE, RunRecord
 from app.deps import Services, ServicesDep
 from app.errors import ApiError
 from app.events import EventLog, history, stream
-from app.runs_service import check_weights, correct, queue_run, start_run
-from app.schemas import AnnotationIn, BoxesOut, GroundTruthScores, RunCreate, RunOut
+from app.runs_service import check_params, check_weights, correct, queue_run, start_run
+from app.schemas import (
+    AnnotationIn,
+    BoxesOut,
+    GroundTruthScores,
+    RerunIn,
+    RunCreate,
+    RunOut,
+)
 from app.storage import ID_PATTERN
 from app.tracks import otb_text, read_run_trace, traced_boxes
 from app.validation import require_run, require_video
@@ -47,6 +54,7 @@ async def create_run(body: RunCreate, services: ServicesDep) -> RunOut:
         body.tracker,
         body.direction,
         LEARN_KEYFRAMES if body.learn_keyframes is None else body.learn_keyframes,
+        body.params,
     )
     return _out(services, run)
 
@@ -138,12 +146,18 @@ async def resume_run(run_id: RunId, services: ServicesDep) -> RunOut:
 
 
 @router.post("/{run_id}/rerun", status_code=201, response_model=RunOut, responses=_ERRORS)
-async def rerun(run_id: RunId, services: ServicesDep) -> RunOut:
+async def rerun(run_id: RunId, services: ServicesDep, body: RerunIn | None = None) -> RunOut:
     """A new run with the same video, start frame, box, mode, seed, weights, tracker,
-    direction, learnt keyframes and rejected boxes."""
+    direction, learnt keyframes, rejected boxes and parameter overrides; a body's
+    ``params`` replace the overrides (``{}``: the server's defaults)."""
     run = require_run(services, run_id)
     video = require_video(services, run.video_id)
     options = services.store.get_run_options(run.id)
+    tracker = None if options is None else options.tracker
+    if body is not None and body.params is not None:
+        params = check_params(services, body.params, tracker)
+    else:
+        params = () if options is None else options.params
     new = queue_run(
         services,
         video,
@@ -154,11 +168,12 @@ async def rerun(run_id: RunId, services: ServicesDep) -> RunOut:
         check_weights(services, run.weights),
         run.frames_total,
         parent_id=run.id,
-        tracker=None if options is None else options.tracker,
+        tracker=tracker,
         direction="forward" if options is None else options.direction,
         learn_keyframes=0 if options is None else options.learn_keyframes,
         keyframes=() if options is None else options.keyframes,  # the same ones
         rejected=() if options is None else options.rejected,
+        params=params,
     )
     return _out(services, new)
 

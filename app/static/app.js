@@ -266,7 +266,29 @@ function runForm() {
   };
   const max = parseInt($("run-max").value, 10);
   if (max > 0) body.max_frames = max;
+  const params = parseParams($("run-params").value);
+  if (Object.keys(params).length) body.params = params;
   return body;
+}
+
+// "KEY=VALUE, ..." -> {KEY: value}: true/false as booleans, numbers as numbers, the rest as
+// text; the server checks names, types and ranges (422 says which).
+function parseParams(text) {
+  const out = {};
+  for (const item of text.split(",").map((s) => s.trim()).filter(Boolean)) {
+    const at = item.indexOf("=");
+    if (at < 1) throw new Error(`parameters: expected KEY=VALUE, got "${item}"`);
+    const key = item.slice(0, at).trim().replaceAll("-", "_");
+    const raw = item.slice(at + 1).trim();
+    const num = Number(raw);
+    out[key] = raw === "true" ? true : raw === "false" ? false
+      : raw !== "" && Number.isFinite(num) ? num : raw;
+  }
+  return out;
+}
+
+function paramsText(params) {
+  return Object.entries(params || {}).map(([k, v]) => `${k}=${v}`).join(", ");
 }
 
 async function startRun(event) {
@@ -355,7 +377,8 @@ function renderRuns() {
       status,
       progressCell(r),
       el("td", {}, r.fps ? r.fps.toFixed(2) : "–"),
-      el("td", {}, `${r.mode} / ${r.seed}`),
+      el("td", { title: paramsText(r.params) ? `parameters: ${paramsText(r.params)}` : "" },
+        `${r.mode} / ${r.seed}${paramsText(r.params) ? " *" : ""}`),
       el("td", {}, `${r.start_frame}–${r.end_frame - 1}`),
       downloads,
       actions,

@@ -82,9 +82,13 @@ def test_set_overrides_are_typed_checked_and_name_the_tracker_workflows(tmp_path
         "anchor_share": 0.25,
         "proposals": 32,
     }
-    with pytest.raises(ValueError, match="expected KEY=VALUE"):
+    with pytest.raises(ValueError, match="unknown tracker parameter 'nope'"):
         bench.tracker_overrides(["nope=1"])
-    with pytest.raises(ValueError, match="takes a int"):
+    with pytest.raises(ValueError, match="expected KEY=VALUE"):
+        bench.tracker_overrides(["proposals"])
+    with pytest.raises(ValueError, match="confidence_threshold must be in"):
+        bench.tracker_overrides(["confidence_threshold=2"])
+    with pytest.raises(ValueError, match="takes an integer"):
         bench.tracker_overrides(["proposals=many"])
     root = tmp_path / "seqs"
     _otb_folder(root, "Synth", 12, seed=6)

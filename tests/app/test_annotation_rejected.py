@@ -141,7 +141,7 @@ def test_an_old_database_gains_the_rejected_columns(tmp_path):
         AnnotationRecord("v1", 4, (1.0, 2.0, 3.0, 4.0), 5.0, None)
     ]
     options = store.get_run_options("r1")
-    assert options is not None and options.rejected == ()
+    assert options is not None and options.rejected == () and options.params == ()
     store.close()
 
 

@@ -251,6 +251,41 @@ def test_drag_box_starts_run_with_that_box(env):
     env.shot("live_run_done")
 
 
+def test_parameters_field_reaches_the_run_and_names_a_bad_one(env):
+    env.session.select_run(env.crafted_id)
+    env.session.set_frame(0)
+    env.wait_status(0)
+    env.session.selection = (30.0, 25.0, 45.0, 70.0)
+    env.session.panel.max_frames.value = RUN_FRAMES
+    known = {r.id for r in env.services.store.list_runs(limit=100)}
+    # viser's label does not point at its input (for= another id): the input in its row
+    row = "//label[text()='Parameters']/ancestor::div[contains(@class, 'mantine-Flex-root')][1]"
+    field = env.page.locator(f"xpath={row}//input")
+    field.fill("lost_folow=0.3")  # a typo: named in the notice, nothing queued
+    field.press("Enter")
+    wait_until(lambda: env.session.panel.params.value == "lost_folow=0.3", what="the typed text")
+    env.page.get_by_role("button", name="Start run from this frame").click()
+    wait_until(
+        lambda: "did you mean lost_follow" in env.page.inner_text("body"), what="the error notice"
+    )
+    assert env.new_runs(known) == []
+    field.fill("lost_follow=0.3, proposals=8")
+    field.press("Enter")
+    wait_until(lambda: "proposals=8" in str(env.session.panel.params.value), what="the new text")
+    env.page.get_by_role("button", name="Start run from this frame").click()
+    run = wait_until(lambda: env.new_runs(known), what="a new run")[0]
+    options = env.services.store.get_run_options(run.id)
+    assert dict(options.params) == {"lost_follow": 0.3, "proposals": 8}
+    wait_until(
+        lambda: "parameters: lost_follow=0.3, proposals=8" in env.page.inner_text("body"),
+        timeout=30,
+        what="the run line listing its parameters",
+    )
+    env.shot("run_parameters")
+    wait_until(lambda: env.services.store.get_run(run.id).status == "done", timeout=90)
+    env.session.panel.params.value = ""
+
+
 def test_jump_to_failure(env):
     env.session.select_run(env.crafted_id)
     env.session.set_frame(0)

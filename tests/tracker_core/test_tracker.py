@@ -434,12 +434,43 @@ def test_parameter_overrides_are_typed():
 
     p = with_overrides(TrackerParams(), ["proposals=32", "region-scale=1.5", "max_iter=7"])
     assert (p.proposals, p.region_scale, p.max_iter) == (32, 1.5, 7)
-    with pytest.raises(ValueError, match="KEY one of"):
+    with pytest.raises(ValueError, match="unknown tracker parameter 'no_such'"):
         with_overrides(TrackerParams(), ["no_such=1"])
-    with pytest.raises(ValueError, match="takes a int"):
+    with pytest.raises(ValueError, match="did you mean lost_follow"):
+        with_overrides(TrackerParams(), ["lost_folow=0.3"])
+    with pytest.raises(ValueError, match="expected KEY=VALUE"):
+        with_overrides(TrackerParams(), ["proposals"])
+    with pytest.raises(ValueError, match="proposals takes an integer"):
         with_overrides(TrackerParams(), ["proposals=lots"])
     with pytest.raises(ValueError, match="proposal_top"):
         with_overrides(TrackerParams(), ["proposals=4", "proposal_top=5"])
+
+
+def test_json_changes_are_checked_by_the_fields_type_and_range():
+    from tracker_core.params import FIXED_FIELDS, with_changes
+
+    base = TrackerParams(proposals=32)
+    p = with_changes(base, {"lost_follow": 1, "bbox_regression_feedback": True, "bfloat16": "off"})
+    assert (p.lost_follow, p.bbox_regression_feedback, p.bfloat16) == (1.0, True, "off")
+    assert type(p.lost_follow) is float and p.proposals == 32  # on the base, an int as a float
+    assert with_changes(base, {}) == base
+    bad = [
+        ({"proposals": 1.5}, "proposals takes an integer"),
+        ({"proposals": True}, "proposals takes an integer"),  # a bool is no number
+        ({"lost_follow": "0.3"}, "lost_follow takes a number"),
+        ({"lost_follow": float("nan")}, "lost_follow takes a number"),
+        ({"bbox_regression_feedback": 1}, "takes true or false"),
+        ({"bfloat16": 3}, "bfloat16 takes a string"),
+        ({"bfloat16": "fast"}, "bfloat16 must be one of"),
+        ({"confidence_threshold": 1.0}, "confidence_threshold must be in"),
+        ({"__post_init__": 1}, "unknown tracker parameter"),
+    ]
+    for changes, message in bad:
+        with pytest.raises(ValueError, match=message):
+            with_changes(base, changes)
+    assert with_changes(base, {"mode": "st"}).mode == "st"
+    with pytest.raises(ValueError, match="mode is the run's own setting"):
+        with_changes(base, {"mode": "st"}, FIXED_FIELDS)  # a run's mode comes from the run
 
 
 def _weights(net) -> list[np.ndarray]:
