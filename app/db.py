@@ -180,6 +180,9 @@ _ANNOTATION_MIGRATIONS = {
     ("run_options", "params"): (
         "ALTER TABLE run_options ADD COLUMN params TEXT NOT NULL DEFAULT '{}'"
     ),
+    ("annotation_workflows", "params"): (
+        "ALTER TABLE annotation_workflows ADD COLUMN params TEXT NOT NULL DEFAULT '{}'"
+    ),
 }
 
 
@@ -204,7 +207,8 @@ CREATE TABLE IF NOT EXISTS annotation_workflows (
     method TEXT NOT NULL DEFAULT 'track' CHECK (method IN ('track', 'interpolate')),
     merge TEXT NOT NULL DEFAULT 'crossfade',
     learn_keyframes INTEGER NOT NULL,
-    fallback INTEGER NOT NULL DEFAULT 0
+    fallback INTEGER NOT NULL DEFAULT 0,
+    params TEXT NOT NULL DEFAULT '{}'
 );
 -- the user keyframes a TIMR run learns from besides its start (a JSON list of [frame, x, y,
 -- w, h]), chosen when it is queued so that a resume learns the same ones
@@ -284,6 +288,8 @@ class WorkflowRecord:
     merge: MergeRule = "crossfade"  # how forward and backward passes combine
     learn_keyframes: int = LEARN_KEYFRAMES  # passes learn from this many other keyframes
     fallback: bool = FALLBACK  # untrusted stretches interpolated (app.annotation.merge)
+    # (name, value): TrackerParams overrides its TIMR passes track with, as RunOptions.params
+    params: tuple[tuple[str, ParamValue], ...] = ()
 
 
 @dataclass(frozen=True, slots=True)
@@ -367,14 +373,15 @@ class AnnotationStoreMixin:
         if not rows:
             return None
         row = dict(rows[0])
-        return WorkflowRecord(**{**row, "fallback": bool(row["fallback"])})
+        params = tuple(sorted(json.loads(row.pop("params")).items()))
+        return WorkflowRecord(**{**row, "fallback": bool(row["fallback"]), "params": params})
 
     def put_workflow(self, wf: WorkflowRecord) -> None:
         with self._tx() as c:
             c.execute(
                 "INSERT OR REPLACE INTO annotation_workflows "
                 "(video_id, tracker, seed, weights, revision, created_at, method, merge, "
-                "learn_keyframes, fallback) VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, ?)",
+                "learn_keyframes, fallback, params) VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?)",
                 (
                     wf.video_id,
                     wf.tracker,
@@ -386,6 +393,7 @@ class AnnotationStoreMixin:
                     wf.merge,
                     wf.learn_keyframes,
                     int(wf.fallback),
+                    json.dumps(dict(wf.params)),
                 ),
             )
 

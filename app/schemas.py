@@ -296,6 +296,11 @@ class WorkflowIn(_Strict):
         "pass failed, re-detected or below the confidence threshold) between the trusted "
         f"boxes around them; new workflows: {str(FALLBACK).lower()}",
     )
+    params: ParamsIn | None = Field(
+        None,
+        description="TrackerParams overrides for the TIMR passes queued from now on (as a "
+        "run's params; null: keep them; {}: none, the server's)",
+    )
 
 
 class WorkflowOut(BaseModel):
@@ -307,6 +312,7 @@ class WorkflowOut(BaseModel):
     merge: MergeName
     learn_keyframes: int
     fallback: bool
+    params: dict[str, bool | int | float | str] = Field(default_factory=dict)
     revision: int
 
 

@@ -15,13 +15,14 @@ that covered its middle (a segment set to ``interpolate`` stays interpolated whe
 
 A pass is not run twice: when a replaced segment's forward pass went through the new
 segment's first keyframe with exactly its box (it started there, or it tracked that box
-there: the annotator accepted it) with the same tracker, seed and weights, and has already
-traced every frame of the new segment, the new segment takes that run over instead of
-queueing another (likewise a backward pass through its last keyframe). A keyframe that
-splits a segment so queues one pass per side, not two (accepting a pass's own box: one in
-all), and the boxes the annotator already saw come from the same run. A taken-over run
-that is still going past the segment is stopped (``cancelled``, its frames kept); a pass
-counts as done once it has traced the segment's frames, whatever its status.
+there: the annotator accepted it) with the same tracker, seed, weights and parameter
+overrides, and has already traced every frame of the new segment, the new segment takes
+that run over instead of queueing another (likewise a backward pass through its last
+keyframe). A keyframe that splits a segment so queues one pass per side, not two
+(accepting a pass's own box: one in all), and the boxes the annotator already saw come
+from the same run. A taken-over run that is still going past the segment is stopped
+(``cancelled``, its frames kept); a pass counts as done once it has traced the segment's
+frames, whatever its status.
 
 Passes are ordinary runs (``app.jobs``: cancellable, resumable, SSE), with a
 :class:`app.db.RunOptions` row naming the tracker and the direction.
@@ -60,7 +61,7 @@ from app.db import (
 )
 from app.deps import Services
 from app.errors import ApiError
-from app.runs_service import check_weights, queue_run, rejected_box
+from app.runs_service import Params, check_weights, queue_run, rejected_box
 from app.storage import new_id
 from app.tracks import TrackEntry, merge_track
 from tracker_core.params import TrackerParams
@@ -94,9 +95,10 @@ def ensure_workflow(
     merge: MergeRule | None = None,
     learn_keyframes: int | None = None,
     fallback: bool | None = None,
+    params: Params | None = None,
 ) -> WorkflowRecord:
     """The video's workflow row, created (TIMR MT, seed 0, default weights, ``track``) or
-    updated."""
+    updated; ``params``: already checked (``app.runs_service.check_params``)."""
     wf = services.store.get_workflow(video.id)
     if wf is None:
         wf = WorkflowRecord(video.id, "timr-mt", 0, "default", 0, time.time())
@@ -109,6 +111,7 @@ def ensure_workflow(
         merge=merge or wf.merge,
         learn_keyframes=wf.learn_keyframes if learn_keyframes is None else learn_keyframes,
         fallback=wf.fallback if fallback is None else fallback,
+        params=wf.params if params is None else params,
     )
     if changed != wf or services.store.get_workflow(video.id) is None:
         services.store.put_workflow(changed)
@@ -227,6 +230,8 @@ def _reusable(
         options = services.store.get_run_options(run.id)
         if options is None or options.tracker != seg.tracker or options.direction != direction:
             return None
+        if options.params != _pass_params(wf, seg):
+            return None
         if run.start_frame != at or run.box != box:
             there = services.annotation.passes(services.data, run.id).get(at)
             if there is None or there.box != box:
@@ -270,6 +275,7 @@ def _queue_passes(
         return replace(seg, forward_run=None, backward_run=None)
     a, b = seg.start_frame, seg.end_frame
     mode: Literal["mt", "st"] = "st" if seg.tracker == "timr-st" else "mt"
+    params = _pass_params(wf, seg)
     weights = check_weights(services, wf.weights)
     fwd, bwd = reuse
     if seg.start_box is not None and fwd is None:  # forward over a .. b-1 (a: the init)
@@ -286,6 +292,7 @@ def _queue_passes(
             seg.tracker,
             "forward",
             wf.learn_keyframes,
+            params=params,
         ).id
     if seg.end_box is not None and bwd is None:  # backward over b .. a+1
         bwd = queue_run(
@@ -301,8 +308,14 @@ def _queue_passes(
             seg.tracker,
             "backward",
             wf.learn_keyframes,
+            params=params,
         ).id
     return replace(seg, forward_run=fwd, backward_run=bwd)
+
+
+def _pass_params(wf: WorkflowRecord, seg: SegmentRecord) -> Params:
+    """The parameter overrides of the segment's passes: the workflow's, for TIMR."""
+    return () if seg.tracker == "csrt" else wf.params
 
 
 def _runs_of(segments: list[SegmentRecord]) -> set[str]:

@@ -14,6 +14,7 @@ from app.db import RESUMABLE, SegmentRecord, VideoRecord, WorkflowRecord
 from app.deps import Services, ServicesDep
 from app.errors import ApiError
 from app.routers.runs import resume_run
+from app.runs_service import check_params
 from app.schemas import (
     AnnotationOut,
     EditOut,
@@ -52,6 +53,7 @@ def _workflow_out(wf: WorkflowRecord) -> WorkflowOut:
         merge=wf.merge,
         learn_keyframes=wf.learn_keyframes,
         fallback=wf.fallback,
+        params=dict(wf.params),
         revision=wf.revision,
     )
 
@@ -129,9 +131,11 @@ def get_workflow(video_id: VideoId, services: ServicesDep) -> WorkflowOut:
 
 @router.put("/{video_id}/workflow", response_model=WorkflowOut, responses=_ERRORS)
 async def put_workflow(video_id: VideoId, body: WorkflowIn, services: ServicesDep) -> WorkflowOut:
-    """Put the video in the segment workflow, or change the tracker, seed and weights that
-    new segments use (existing segments keep theirs: ``PATCH .../segments/{id}``)."""
+    """Put the video in the segment workflow, or change the tracker, seed, weights and
+    tracker parameters that new segments use (existing segments keep theirs: ``PATCH
+    .../segments/{id}``)."""
     video = require_video(services, video_id)
+    params = None if body.params is None else check_params(services, body.params, None)
     with services.annotation.editing(video.id):
         wf = m.ensure_workflow(
             services,
@@ -143,6 +147,7 @@ async def put_workflow(video_id: VideoId, body: WorkflowIn, services: ServicesDe
             body.merge,
             body.learn_keyframes,
             body.fallback,
+            params,
         )
         m.sync(services, video, wf)  # keyframes stored before the workflow existed
     return _workflow_out(wf)

@@ -164,4 +164,5 @@ def test_an_old_database_gains_the_workflow_column(tmp_path):
     store = Store(path)
     wf = store.get_workflow("v1")
     assert wf is not None and wf.revision == 3 and wf.learn_keyframes == LEARN_KEYFRAMES
+    assert wf.params == ()
     store.close()

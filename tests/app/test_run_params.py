@@ -7,7 +7,7 @@ from __future__ import annotations
 import pytest
 
 from app.server import add_arguments, settings_from_args
-from tests.app.helpers import FAST, running_app, upload, wait_for, wait_for_frames
+from tests.app.helpers import FAST, running_app, upload, wait_for, wait_for_frames, wait_idle
 from tests.app.test_annotation_keyframes import _header
 
 
@@ -158,3 +158,32 @@ def test_the_debuggers_parameter_field_parses_like_set():
         run_params("lost_folow=0.3")
     with pytest.raises(ApiError, match="expected KEY=VALUE"):
         run_params("proposals")
+
+
+def test_workflow_params_reach_its_passes_and_a_change_retracks_new_segments(tmp_path, media):
+    with running_app(tmp_path) as client:
+        vid = upload(client, media["v12"]).json()["id"]
+        url = f"/api/videos/{vid}/workflow"
+        bad = client.put(url, json={"params": {"proposals": 0.5}})
+        assert bad.status_code == 422 and "proposals takes an integer" in bad.text
+        wf = client.put(url, json={"params": {"proposals": 8}}).json()
+        assert wf["params"] == {"proposals": 8}
+        assert client.put(url, json={"seed": 1}).json()["params"] == {"proposals": 8}  # kept
+        box = media["box12"]
+        for f in (0, 11):
+            assert client.post(f"/api/videos/{vid}/keyframes", json={"frame": f, "box": box})
+        wait_idle(client, vid)
+        (seg,) = client.get(f"/api/videos/{vid}/segments").json()["segments"]
+        first = seg["forward_run"]
+        for d in ("forward_run", "backward_run"):
+            run = client.get(f"/api/runs/{seg[d]}").json()
+            assert run["params"] == {"proposals": 8}
+            assert _header(client, run["id"])["params"]["proposals"] == 8
+        # new parameters: the split segment's forward pass is not taken over from the old one
+        assert client.put(url, json={"params": {}}).json()["params"] == {}
+        client.post(f"/api/videos/{vid}/keyframes", json={"frame": 5, "box": box})
+        wait_idle(client, vid)
+        segs = client.get(f"/api/videos/{vid}/segments").json()["segments"]
+        head = next(s for s in segs if s["start_frame"] == 0)
+        assert head["forward_run"] != first
+        assert client.get(f"/api/runs/{head['forward_run']}").json()["params"] == {}
