@@ -14,7 +14,6 @@ from tests.app.helpers import (
     WIDTH,
     images_zip,
     read_events,
-    running_app,
     upload,
     wait_for,
     wait_for_frames,
@@ -24,12 +23,6 @@ from tracker_core.models import SHIPPED_BACKBONE
 from tracker_core.trace import FrameTrace, TraceHeader
 
 N = 12
-
-
-@pytest.fixture(scope="module")
-def client(tmp_path_factory):
-    with running_app(tmp_path_factory.mktemp("data")) as c:
-        yield c
 
 
 @pytest.fixture(scope="module")

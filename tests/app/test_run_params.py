@@ -12,12 +12,6 @@ from tests.app.test_annotation_keyframes import _header
 
 
 @pytest.fixture(scope="module")
-def client(tmp_path_factory):
-    with running_app(tmp_path_factory.mktemp("data")) as c:
-        yield c
-
-
-@pytest.fixture(scope="module")
 def video(client, media):
     return upload(client, media["v12"]).json()
 
