@@ -129,6 +129,13 @@ class RerunIn(_Strict):
     )
 
 
+class TrackerParamOut(BaseModel):
+    name: str
+    type: Literal["boolean", "integer", "number", "string"]
+    value: bool | int | float | str = Field(description="this server's (timr serve --set)")
+    default: bool | int | float | str = Field(description="tracker_core's default")
+
+
 class GroundTruthScores(BaseModel):
     """The run against the video's ground truth (``tracker_core.metrics.score_sequence``:
     OTB/got10k one-pass) on the frames both have."""

@@ -117,7 +117,8 @@ def build_panel(gui: viser.GuiApi, backend_url: str) -> Panel:
             "Parameters",
             "",
             hint="tracker parameters for the run, KEY=VALUE, comma-separated "
-            "(e.g. lost_follow=0.3, proposals=32); empty: the server's",
+            "(e.g. lost_follow=0.3, proposals=32; the list: /api/tracker-params); empty: the "
+            "server's",
         )
         w["start"] = gui.add_button("Start run from this frame")
         w["correct_btn"] = gui.add_button(

@@ -1,10 +1,13 @@
 from __future__ import annotations
 
+import dataclasses
+
 from fastapi import APIRouter, Request
 
 from app import __version__
 from app.deps import ServicesDep
-from app.schemas import Health
+from app.schemas import Health, TrackerParamOut
+from tracker_core.params import FIXED_FIELDS, TrackerParams
 
 router = APIRouter(prefix="/api", tags=["health"])
 
@@ -17,3 +20,21 @@ def health(services: ServicesDep, request: Request) -> Health:
     if services.viser_url is not None:
         url = str(request.base_url).rstrip("/") + services.viser_url
     return Health(status="ok", version=__version__, viser_url=url)
+
+
+@router.get("/tracker-params", response_model=list[TrackerParamOut])
+def tracker_params(services: ServicesDep) -> list[TrackerParamOut]:
+    """The TIMR tracker parameters a run's (or a workflow's) ``params`` may change, with
+    this server's value (``timr serve --set``, else the core default) and the JSON type."""
+    current = services.settings.tracker_params or TrackerParams()
+    kinds = {bool: "boolean", int: "integer", float: "number", str: "string"}
+    out = []
+    for f in dataclasses.fields(TrackerParams):
+        if f.name in FIXED_FIELDS:
+            continue
+        value = getattr(current, f.name)
+        default = getattr(TrackerParams(), f.name)
+        out.append(
+            TrackerParamOut(name=f.name, type=kinds[type(value)], value=value, default=default)
+        )
+    return out

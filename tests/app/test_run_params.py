@@ -42,6 +42,27 @@ def test_a_runs_params_reach_its_tracker_and_its_trace(client, video, media):
     assert header["params"]["proposals"] == FAST.proposals and header["params"]["lost_follow"] == 1
 
 
+def test_the_parameters_are_listed_with_the_servers_values(client):
+    listed = {p["name"]: p for p in client.get("/api/tracker-params").json()}
+    assert "mode" not in listed and len(listed) > 50
+    assert listed["lost_follow"] == {
+        "name": "lost_follow",
+        "type": "number",
+        "value": 1.0,
+        "default": 1.0,
+    }
+    assert listed["init_iterations"]["value"] == FAST.init_iterations != 60
+    assert listed["init_iterations"]["default"] == 60
+    assert listed["init_iterations"]["type"] == "integer"
+    assert listed["bbox_regression_feedback"]["type"] == "boolean"
+    assert listed["bfloat16"] == {
+        "name": "bfloat16",
+        "type": "string",
+        "value": "auto",
+        "default": "auto",
+    }
+
+
 @pytest.mark.parametrize(
     ("params", "message"),
     [
