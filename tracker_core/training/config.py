@@ -30,7 +30,9 @@ class TrainConfig:
     trunk_lr_multiplier: float = 0.1
     # --- data (sequences come from the data roots; validation ones are held out)
     frames_per_domain: int = 60  # evenly spaced annotated frames cached per sequence
-    synthetic_domains: int = 6  # synthetic sequences with textures cut from training frames
+    # synthetic sequences with textures cut from training frames; on the Lite1 fold models
+    # 0 and 12 cross-validated behind 6 (0.558 and 0.564 against 0.584, round 20)
+    synthetic_domains: int = 6
     synthetic_frames: int = 60
     validation: tuple[str, ...] = ("Bird2", "Surfer", "person11", "Toy")
     validation_frames: int = 60  # frames tracked per validation sequence
