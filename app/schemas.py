@@ -19,6 +19,7 @@ from app.db import (
     VideoRecord,
 )
 from app.storage import ID_PATTERN
+from tracker_core.params import ParamValue
 
 Id = Annotated[str, Field(pattern=ID_PATTERN, description="a server-made id")]
 Coordinate = Annotated[float, Field(allow_inf_nan=False, ge=-1e7, le=1e7)]
@@ -132,8 +133,8 @@ class RerunIn(_Strict):
 class TrackerParamOut(BaseModel):
     name: str
     type: Literal["boolean", "integer", "number", "string"]
-    value: bool | int | float | str = Field(description="this server's (timr serve --set)")
-    default: bool | int | float | str = Field(description="tracker_core's default")
+    value: ParamValue = Field(description="this server's (timr serve --set)")
+    default: ParamValue = Field(description="tracker_core's default")
 
 
 class GroundTruthScores(BaseModel):
@@ -174,7 +175,7 @@ class RunOut(BaseModel):
         default_factory=list,
         description="the user keyframes (frames) it learns from when it starts, nearest first",
     )
-    params: dict[str, bool | int | float | str] = Field(
+    params: dict[str, ParamValue] = Field(
         default_factory=dict,
         description="its TrackerParams overrides (empty: the server's defaults)",
     )
@@ -319,7 +320,7 @@ class WorkflowOut(BaseModel):
     merge: MergeName
     learn_keyframes: int
     fallback: bool
-    params: dict[str, bool | int | float | str] = Field(default_factory=dict)
+    params: dict[str, ParamValue] = Field(default_factory=dict)
     revision: int
 
 

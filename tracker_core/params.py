@@ -394,8 +394,9 @@ def resolve_precision(params: TrackerParams) -> TrackerParams:
     return dataclasses.replace(params, bfloat16=bfloat16, trunk_bfloat16=trunk)
 
 
-#: A parameter's value as JSON and ``--set`` carry it.
+#: A parameter's value as JSON and ``--set`` carry it, and its JSON Schema type name.
 ParamValue = bool | int | float | str
+JSON_TYPES: dict[type, str] = {bool: "boolean", int: "integer", float: "number", str: "string"}
 #: Fields a run's overrides may not set: the mode comes from the run (its tracker).
 FIXED_FIELDS = frozenset({"mode"})
 
@@ -405,13 +406,14 @@ def parse_overrides(items: list[str] | tuple[str, ...]) -> dict[str, ParamValue]
     true/false/1/0, int, float or text. Raises ValueError for an unknown key or a value of
     the wrong type."""
     defaults = TrackerParams()
+    names = set(_names())
     changes: dict[str, ParamValue] = {}
     for item in items:
         key, sep, text = item.partition("=")
         key = key.strip().replace("-", "_")
         if not sep:
             raise ValueError(f"--set {item!r}: expected KEY=VALUE")
-        if key not in _names():
+        if key not in names:
             raise ValueError(f"--set {item!r}: {_unknown(key)}")
         current, text = getattr(defaults, key), text.strip()
         try:

@@ -7,7 +7,7 @@ from fastapi import APIRouter, Request
 from app import __version__
 from app.deps import ServicesDep
 from app.schemas import Health, TrackerParamOut
-from tracker_core.params import FIXED_FIELDS, TrackerParams
+from tracker_core.params import FIXED_FIELDS, JSON_TYPES, TrackerParams
 
 router = APIRouter(prefix="/api", tags=["health"])
 
@@ -26,15 +26,15 @@ def health(services: ServicesDep, request: Request) -> Health:
 def tracker_params(services: ServicesDep) -> list[TrackerParamOut]:
     """The TIMR tracker parameters a run's (or a workflow's) ``params`` may change, with
     this server's value (``timr serve --set``, else the core default) and the JSON type."""
-    current = services.settings.tracker_params or TrackerParams()
-    kinds = {bool: "boolean", int: "integer", float: "number", str: "string"}
-    out = []
-    for f in dataclasses.fields(TrackerParams):
-        if f.name in FIXED_FIELDS:
-            continue
-        value = getattr(current, f.name)
-        default = getattr(TrackerParams(), f.name)
-        out.append(
-            TrackerParamOut(name=f.name, type=kinds[type(value)], value=value, default=default)
+    defaults = TrackerParams()
+    current = services.settings.tracker_params or defaults
+    return [
+        TrackerParamOut(
+            name=f.name,
+            type=JSON_TYPES[type(getattr(defaults, f.name))],
+            value=getattr(current, f.name),
+            default=getattr(defaults, f.name),
         )
-    return out
+        for f in dataclasses.fields(TrackerParams)
+        if f.name not in FIXED_FIELDS
+    ]

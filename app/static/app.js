@@ -367,6 +367,7 @@ function renderRuns() {
     if (!ACTIVE.has(r.status)) add("re-run", "rerun");
     add("delete", "delete");
     const status = el("td", { class: `status-${r.status}`, title: r.error || "" }, r.status);
+    const changed = paramsText(r.params);  // the run's parameter overrides, "" for none
     const downloads = el("td", {},
       el("a", { href: `/api/runs/${r.id}/boxes` }, "boxes"),
       el("a", { href: `/api/runs/${r.id}/boxes?format=otb` }, "otb"),
@@ -377,8 +378,8 @@ function renderRuns() {
       status,
       progressCell(r),
       el("td", {}, r.fps ? r.fps.toFixed(2) : "–"),
-      el("td", { title: paramsText(r.params) ? `parameters: ${paramsText(r.params)}` : "" },
-        `${r.mode} / ${r.seed}${paramsText(r.params) ? " *" : ""}`),
+      el("td", { title: changed ? `parameters: ${changed}` : "" },
+        `${r.mode} / ${r.seed}${changed ? " *" : ""}`),
       el("td", {}, `${r.start_frame}–${r.end_frame - 1}`),
       downloads,
       actions,
