@@ -99,8 +99,8 @@ class RunCreate(_Strict):
         None,
         description='"default" (or null: the shipped model), "random" (no offline training '
         'on the shipped trunk), "random-vggm" / "random-lite0" / "random-lite0-s3" / '
-        '"random-lite1" (no offline training on that backbone), or the file name of a '
-        "checkpoint in DATA/weights",
+        '"random-lite1" / "random-lite2" (no offline training on that backbone), or the file '
+        "name of a checkpoint in DATA/weights",
     )
     max_frames: Annotated[int, Field(ge=1, le=10_000_000)] | None = Field(
         None, description="track at most this many frames (the start frame included)"

@@ -61,7 +61,7 @@ def lite_spec(name: str = "lite0") -> LiteSpec:
     return spec
 
 
-@pytest.mark.parametrize(("variant", "n_blocks"), [("lite0", 16), ("lite1", 21)])
+@pytest.mark.parametrize(("variant", "n_blocks"), [("lite0", 16), ("lite1", 21), ("lite2", 21)])
 def test_lite_layout_matches_the_state_dict(variant: str, n_blocks: int) -> None:
     state = imagenet_lite_state(variant)
     blocks = lite_blocks(variant)
@@ -76,7 +76,8 @@ def test_lite_layout_matches_the_state_dict(variant: str, n_blocks: int) -> None
 
 
 def test_every_lite_backbone_taps_the_ends_of_stages_3_and_5() -> None:
-    """Stride 8 and 16, 40 and 112 channels, each tap the last block of its stage."""
+    """Stride 8 and 16, 40 and 112 channels (Lite2 48 and 120), each tap the last block of
+    its stage."""
     for name, spec in BACKBONES.items():
         if spec is None:
             continue
@@ -90,6 +91,10 @@ def test_every_lite_backbone_taps_the_ends_of_stages_3_and_5() -> None:
     assert lite1.channels == 152
     maps = lite1.dense_maps(np.full((112, 112, 3), 128, np.uint8)).maps
     assert [m.shape[1] for m in maps] == [40, 112]
+    lite2 = LiteBackbone(lite_spec("lite2"))  # ~1.1x wider: 48 and 120 channels
+    assert lite2.trunk.strides == (8, 16)
+    maps = lite2.dense_maps(np.full((112, 112, 3), 128, np.uint8)).maps
+    assert [m.shape[1] for m in maps] == [48, 120] and lite2.channels == 168
 
 
 def test_an_unknown_variant_is_a_clear_error() -> None:
@@ -276,6 +281,7 @@ def test_random_weight_names_pick_their_trunk() -> None:
         "random-lite0",
         "random-lite0-s3",
         "random-lite1",
+        "random-lite2",
     }
     _, ckpt = load_network("random-vggm", "st")
     assert ckpt.config.backbone == "vggm" and ckpt.meta["kind"] == "random-backbone"

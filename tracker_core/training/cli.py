@@ -35,8 +35,9 @@ def add_parser(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None
     tr.add_argument(
         "--backbone",
         default=d.backbone,
-        help="trunk source: 'random' (VGG-M), 'lite0' / 'lite0-s3' / 'lite1' (ImageNet "
-        "EfficientNet-Lite0 / -Lite1), a TIMR checkpoint .pt, or imagenet-vgg-m.mat",
+        help="trunk source: 'random' (VGG-M), 'lite0' / 'lite0-s3' / 'lite1' / 'lite2' "
+        "(ImageNet EfficientNet-Lite0 / -Lite1 / -Lite2), a TIMR checkpoint .pt, or "
+        "imagenet-vgg-m.mat",
     )
     tr.add_argument("--region-scale", type=float, default=d.region_scale)
     tr.add_argument(
@@ -44,7 +45,7 @@ def add_parser(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None
         type=int,
         default=d.tune_blocks,
         help="fine-tune the trunk's last N blocks too (lite0: up to 6, the blocks after its "
-        "stride-8 tap, 3 = stage 5; lite1: up to 8, 4 = stage 5); their weights go in the "
+        "stride-8 tap, 3 = stage 5; lite1, lite2: up to 8, 4 = stage 5); their weights go in the "
         "checkpoint",
     )
     tr.add_argument(

@@ -19,12 +19,12 @@ class TrainConfig:
     seed: int = 0
     # --- the backbone: "random" (the calibrated random conv1-3 of tracker_core.models), a
     # TIMR checkpoint (.pt, conv1-fc5 taken from it), MatConvNet imagenet-vgg-m.mat, or an
-    # ImageNet trunk by name ("lite0", "lite0-s3", "lite1": tracker_core.backbones; conv4-fc5
-    # random).
+    # ImageNet trunk by name ("lite0", "lite0-s3", "lite1", "lite2": tracker_core.backbones;
+    # conv4-fc5 random).
     backbone: str = "random"
     region_scale: float = 1.0  # as TrackerParams.region_scale: the cached maps' scale
     # the trunk's last blocks that train too (lite0: 0..6, the blocks after the stride-8
-    # tap, 3 = stage 5; lite1: 0..8, 4 = stage 5), at lr x trunk_lr_multiplier; their
+    # tap, 3 = stage 5; lite1, lite2: 0..8, 4 = stage 5), at lr x trunk_lr_multiplier; their
     # weights go in the checkpoint
     tune_blocks: int = 0
     trunk_lr_multiplier: float = 0.1
