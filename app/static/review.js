@@ -4,7 +4,10 @@
 // (state, api, el, $, showFrame, boxInputs, draw).
 "use strict";
 
-const review = { videoId: null, revision: -1, segments: [], items: [], track: new Map(), busy: false };
+const review = {
+  videoId: null, revision: -1, segments: [], items: [], track: new Map(), busy: false,
+  workflow: null, // the video's workflow settings (GET/PUT .../workflow), null before it has one
+};
 
 function reviewSection() {
   let section = $("review-section");
@@ -20,6 +23,11 @@ function reviewSection() {
           el("option", { value: "timr-mt" }, "TIMR MT"),
           el("option", { value: "timr-st" }, "TIMR ST"),
           el("option", { value: "csrt" }, "CSRT"))),
+      el("label", {
+        title: "TIMR parameters of the segments tracked from now on, KEY=VALUE, comma-separated "
+          + "(the list: /api/tracker-params); empty: the server's. Segments tracked already keep theirs.",
+      }, "parameters ",
+        el("input", { type: "text", id: "wf-params", size: "30", placeholder: "e.g. lost_follow=0.3" })),
       el("button", { type: "button", id: "add-keyframe", onclick: addKeyframe },
         "Keyframe here (re-track segments)"),
       el("button", { type: "button", id: "delete-keyframe", onclick: deleteKeyframe },
@@ -41,9 +49,7 @@ async function addKeyframe() {
   if (!state.video) return;
   try {
     const v = state.video.id;
-    if (review.revision < 0) {
-      await api("PUT", `/api/videos/${v}/workflow`, { tracker: $("wf-tracker").value });
-    }
+    await putWorkflow(v);
     const out = await api("POST", `/api/videos/${v}/keyframes`, { frame: state.frame, box: boxInputs() });
     state.keyframes = new Map(out.keyframes.map((k) => [k.frame, k.box]));
     say("review-status", `keyframe ${state.frame}: ${out.retracked.length} segment(s) re-tracking`);
@@ -51,6 +57,28 @@ async function addKeyframe() {
   } catch (err) {
     say("review-status", err.message, true);
   }
+}
+
+// The tracker and parameters the form shows, sent when the video has no workflow yet or
+// they differ from its own (they apply to the segments tracked from then on).
+async function putWorkflow(videoId) {
+  const tracker = $("wf-tracker").value;
+  const params = parseParams($("wf-params").value);
+  const wf = review.workflow;
+  if (wf && wf.tracker === tracker && paramsText(wf.params) === paramsText(params)) return;
+  review.workflow = await api("PUT", `/api/videos/${videoId}/workflow`, { tracker, params });
+}
+
+// The form shows the workflow's settings (or the defaults, before the video has one).
+async function loadWorkflow(videoId) {
+  review.workflow = null;
+  try {
+    review.workflow = await api("GET", `/api/videos/${videoId}/workflow`);
+  } catch (err) {
+    if (err.status !== 404) throw err; // 404: not in the workflow yet
+  }
+  $("wf-tracker").value = review.workflow ? review.workflow.tracker : "timr-mt";
+  $("wf-params").value = review.workflow ? paramsText(review.workflow.params) : "";
 }
 
 async function deleteKeyframe() {
@@ -121,6 +149,7 @@ async function refreshReview(force = false) {
   if (v.id !== review.videoId) {
     Object.assign(review, { videoId: v.id, revision: -1, segments: [], items: [], track: new Map() });
     force = true;
+    await loadWorkflow(v.id);
   }
   const segs = await api("GET", `/api/videos/${v.id}/segments`);
   const inWorkflow = segs.segments.length > 0 || segs.revision > 0;

@@ -1,6 +1,7 @@
 """The landing page's segment-workflow panel (app/static/review.js) in headless Chromium,
 on a real loopback server with a 640x480 video: add a keyframe, watch the segments track,
-jump to a review-list frame with one click, accept it as a keyframe.
+jump to a review-list frame with one click, accept it as a keyframe; the panel's tracker
+parameters.
 
 Needs Debian's ``/usr/bin/chromium`` and ``playwright`` (skipped with the reason when
 either is missing). Screenshot: ``$TIMR_TEST_ARTIFACTS/annotation_review.png``."""
@@ -148,3 +149,53 @@ def test_debugger_review_folder_jumps_and_accepts(tmp_path, browser):
         page.screenshot(path=str(ARTIFACTS / "annotation_review_debugger.png"))
         page.get_by_role("button", name="Accept this frame").click(timeout=120_000)
         _wait_keyframe(client.get, vid, top["frame"])
+
+
+def test_review_panel_parameters_reach_the_passes_and_a_typo_is_named(tmp_path, browser):
+    """The panel's "parameters" field: a misspelt name is named under the panel and stores
+    nothing; a right one becomes the workflow's ``params``, its TIMR passes' too, and the
+    field shows the workflow's own after a reload; changing only the tracker keeps them."""
+    data, gt = _clip(tmp_path, seed=9)
+    with (
+        serve(app_settings(tmp_path / "data")) as base,
+        httpx.Client(base_url=base, timeout=60) as http,
+    ):
+        vid = http.post("/api/videos?wait=true", files={"file": ("clip.mp4", data)}).json()["id"]
+        page = browser.new_page(viewport={"width": 1280, "height": 1000})
+        errors: list[str] = []
+        page.on("pageerror", lambda e: errors.append(str(e)))
+        page.goto(base + "/")
+        page.wait_for_selector("#review-section:not([hidden])", timeout=120_000)
+        for key, value in zip(("x", "y", "w", "h"), gt[0], strict=True):
+            page.fill(f"#box-{key}", str(value))
+        page.fill("#wf-params", "lost_folow=0.3")
+        page.click("#add-keyframe")
+        page.locator("#review-status").get_by_text("did you mean lost_follow").wait_for(
+            timeout=60_000
+        )
+        assert http.get(f"/api/videos/{vid}/workflow").status_code == 404
+        assert http.get(f"/api/videos/{vid}/keyframes").json() == []
+        page.fill("#wf-params", "lost_follow=0.3, proposals=16")
+        page.click("#add-keyframe")
+        page.locator("#review-status").get_by_text("re-tracking").wait_for(timeout=60_000)
+        want = {"lost_follow": 0.3, "proposals": 16}
+        assert http.get(f"/api/videos/{vid}/workflow").json()["params"] == want
+        _wait_idle(http.get, vid)
+        runs = http.get("/api/runs").json()
+        assert runs and all(r["params"] == want for r in runs)
+        page.reload()
+        page.wait_for_selector("#review-section:not([hidden])", timeout=120_000)
+        page.wait_for_function(
+            "document.getElementById('wf-params').value === 'lost_follow=0.3, proposals=16'",
+            timeout=60_000,
+        )
+        ARTIFACTS.mkdir(parents=True, exist_ok=True)
+        page.screenshot(path=str(ARTIFACTS / "annotation_parameters.png"), full_page=True)
+        page.select_option("#wf-tracker", "timr-st")  # sent with the next keyframe
+        assert http.get(f"/api/videos/{vid}/workflow").json()["tracker"] == "timr-mt"
+        page.click("#add-keyframe")
+        page.locator("#review-status").get_by_text("re-tracking").wait_for(timeout=60_000)
+        wf = http.get(f"/api/videos/{vid}/workflow").json()
+        assert (wf["tracker"], wf["params"]) == ("timr-st", want)
+        _wait_idle(http.get, vid)
+        assert not errors, errors
