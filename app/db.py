@@ -183,6 +183,9 @@ _ANNOTATION_MIGRATIONS = {
     ("annotation_workflows", "params"): (
         "ALTER TABLE annotation_workflows ADD COLUMN params TEXT NOT NULL DEFAULT '{}'"
     ),
+    ("annotation_workflows", "size"): (
+        "ALTER TABLE annotation_workflows ADD COLUMN size TEXT NOT NULL DEFAULT 'track'"
+    ),
 }
 
 
@@ -208,7 +211,8 @@ CREATE TABLE IF NOT EXISTS annotation_workflows (
     merge TEXT NOT NULL DEFAULT 'crossfade',
     learn_keyframes INTEGER NOT NULL,
     fallback INTEGER NOT NULL DEFAULT 0,
-    params TEXT NOT NULL DEFAULT '{}'
+    params TEXT NOT NULL DEFAULT '{}',
+    size TEXT NOT NULL DEFAULT 'track'
 );
 -- the user keyframes a TIMR run learns from besides its start (a JSON list of [frame, x, y,
 -- w, h]), chosen when it is queued so that a resume learns the same ones
@@ -235,6 +239,8 @@ CREATE INDEX IF NOT EXISTS segments_by_video ON annotation_segments (video_id, s
 
 Tracker = Literal["timr-mt", "timr-st", "csrt"]
 MergeRule = Literal["crossfade", "switch", "nearest", "confidence", "forward"]
+#: where a tracked segment's box sizes come from (app.annotation.merge.keyframe_sizes)
+BoxSize = Literal["track", "keyframes"]
 Direction = Literal["forward", "backward"]
 XYWH = tuple[float, float, float, float]
 #: How many of the video's other user keyframes a TIMR run learns from when it starts (the
@@ -290,6 +296,7 @@ class WorkflowRecord:
     fallback: bool = FALLBACK  # untrusted stretches interpolated (app.annotation.merge)
     # (name, value): TrackerParams overrides its TIMR passes track with, as RunOptions.params
     params: tuple[tuple[str, ParamValue], ...] = ()
+    size: BoxSize = "track"  # tracked segments' box sizes: the passes' or the keyframes'
 
 
 @dataclass(frozen=True, slots=True)
@@ -381,7 +388,8 @@ class AnnotationStoreMixin:
             c.execute(
                 "INSERT OR REPLACE INTO annotation_workflows "
                 "(video_id, tracker, seed, weights, revision, created_at, method, merge, "
-                "learn_keyframes, fallback, params) VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?)",
+                "learn_keyframes, fallback, params, size) "
+                "VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?)",
                 (
                     wf.video_id,
                     wf.tracker,
@@ -394,6 +402,7 @@ class AnnotationStoreMixin:
                     wf.learn_keyframes,
                     int(wf.fallback),
                     json.dumps(dict(wf.params)),
+                    wf.size,
                 ),
             )
 

@@ -13,6 +13,7 @@ from app.db import (
     MAX_LEARN_KEYFRAMES,
     MAX_PARAMS,
     AnnotationRecord,
+    BoxSize,
     RunOptions,
     RunRecord,
     RunStatus,
@@ -309,6 +310,12 @@ class WorkflowIn(_Strict):
         description="TrackerParams overrides for the TIMR passes queued from now on (as a "
         "run's params; null: keep them; {}: none, the server's)",
     )
+    size: BoxSize | None = Field(
+        None,
+        description="tracked segments' box sizes: 'track' (the passes', the default) or "
+        "'keyframes' (each box keeps its centre and takes the keyframes' width and height, "
+        "linear between a segment's two: a fixed-size annotation convention)",
+    )
 
 
 class WorkflowOut(BaseModel):
@@ -321,6 +328,7 @@ class WorkflowOut(BaseModel):
     learn_keyframes: int
     fallback: bool
     params: dict[str, ParamValue] = Field(default_factory=dict)
+    size: BoxSize = "track"
     revision: int
 
 

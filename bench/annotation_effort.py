@@ -38,7 +38,9 @@ not run to the end of the video after each correction. Workflows:
 ``--learn-keyframes N`` sets how many other keyframes each TIMR run learns from (0: off;
 results named ``WORKFLOW+kfN``; without it the server's default); ``--fallback on|off``
 the interpolation of a segment's untrusted stretches (``app.annotation.merge``; results
-named ``WORKFLOW+fb1`` / ``+fb0``; without it the server's default); ``--set KEY=VALUE``
+named ``WORKFLOW+fb1`` / ``+fb0``; without it the server's default); ``--size keyframes``
+the segment workflows' box sizes from the keyframes (``app.annotation.merge.keyframe_sizes``;
+results named ``WORKFLOW+size=keyframes``); ``--set KEY=VALUE``
 (repeatable) a TrackerParams field for the TIMR runs of the server it starts (results
 named ``WORKFLOW+KEY=VALUE``).
 
@@ -568,10 +570,12 @@ def annotate(
     dump: Path | None = None,
     lookahead: int = 0,
     fallback: bool | None = None,
+    size: str | None = None,
 ) -> dict:
     """One simulated annotation of ``seq``; the numbers of it. ``learn_keyframes``: how many
     other keyframes a TIMR run learns from (None: the server's default); ``fallback``: the
     workflow's interpolation of untrusted stretches on or off (None: the server's default);
+    ``size``: the workflow's box sizes, "track" or "keyframes" (None: the default);
     ``dump``: write the states and traces there (the ``segments`` and ``csrt`` loops; see
     :class:`Dump`)."""
     learn = {} if learn_keyframes is None else {"learn_keyframes": learn_keyframes}
@@ -629,6 +633,7 @@ def annotate(
                     "merge": merge,
                     **learn,
                     **({} if fallback is None else {"fallback": fallback}),
+                    **({} if size is None else {"size": size}),
                 },
             )
 
@@ -821,6 +826,13 @@ def main(argv: list[str] | None = None) -> int:
         "server's); the results are then named WORKFLOW+fb1 / +fb0",
     )
     p.add_argument(
+        "--size",
+        choices=("track", "keyframes"),
+        default=None,
+        help="the segment workflows' box sizes: the passes' (default) or the keyframes' "
+        "(app.annotation.merge.keyframe_sizes); the results are then named WORKFLOW+size=S",
+    )
+    p.add_argument(
         "--set",
         action="append",
         default=[],
@@ -930,6 +942,8 @@ def main(argv: list[str] | None = None) -> int:
                     key += f"+kf{args.learn_keyframes}"
                 if args.fallback is not None and wf in ("segments", "csrt", "review"):
                     key += "+fb1" if args.fallback == "on" else "+fb0"
+                if args.size is not None and wf in ("segments", "csrt", "review"):
+                    key += f"+size={args.size}"
                 if wf in ("forward", "segments", "review"):
                     key += "".join(f"+{k}={v}" for k, v in overrides.items())
                 entry = results.setdefault(key, {}).setdefault(
@@ -949,6 +963,7 @@ def main(argv: list[str] | None = None) -> int:
                         args.dump,
                         args.dump_lookahead if args.dump else 0,
                         None if args.fallback is None else args.fallback == "on",
+                        args.size,
                     )
                     entry["runs"].append(r)
                     print(

@@ -46,12 +46,14 @@ from app.annotation.merge import (
     bridge_untrusted,
     hold,
     interpolate,
+    keyframe_sizes,
     merge_passes,
 )
 from app.annotation.review import ReviewItem, review_list
 from app.annotation.state import AnnotationManager  # noqa: F401  (re-exported)
 from app.db import (
     AnnotationRecord,
+    BoxSize,
     MergeRule,
     RunRecord,
     SegmentRecord,
@@ -96,6 +98,7 @@ def ensure_workflow(
     learn_keyframes: int | None = None,
     fallback: bool | None = None,
     params: Params | None = None,
+    size: BoxSize | None = None,
 ) -> WorkflowRecord:
     """The video's workflow row, created (TIMR MT, seed 0, default weights, ``track``) or
     updated; ``params``: already checked (``app.runs_service.check_params``)."""
@@ -112,6 +115,7 @@ def ensure_workflow(
         learn_keyframes=wf.learn_keyframes if learn_keyframes is None else learn_keyframes,
         fallback=wf.fallback if fallback is None else fallback,
         params=wf.params if params is None else params,
+        size=size or wf.size,
     )
     if changed != wf or services.store.get_workflow(video.id) is None:
         services.store.put_workflow(changed)
@@ -467,11 +471,13 @@ class MergedTrack:
 
 def merged(services: Services, video: VideoRecord) -> MergedTrack:
     """The workflow's merged track: keyframes, then each segment's merge or interpolation
-    (and, with the workflow's ``fallback``, its untrusted stretches interpolated)."""
+    (and, with the workflow's ``fallback``, its untrusted stretches interpolated; with its
+    ``size`` "keyframes", the keyframes' box sizes)."""
     keys = {k.frame: k for k in services.store.list_annotations(video.id)}
     wf = services.store.get_workflow(video.id)
     rule: MergeRule = "crossfade" if wf is None else wf.merge
     fallback = wf is not None and wf.fallback
+    keyframe_size = wf is not None and wf.size == "keyframes"
     threshold = _threshold(services)
     boxes: dict[int, MergedBox] = {}
     runs: dict[int, str] = {}
@@ -503,6 +509,8 @@ def merged(services: Services, video: VideoRecord) -> MergedTrack:
             seg_boxes = bridge_untrusted(
                 a, seg.start_box, b, seg.end_box, seg_boxes, fwd, bwd, threshold
             )
+        if keyframe_size:
+            seg_boxes = keyframe_sizes(a, seg.start_box, b, seg.end_box, seg_boxes)
         for f, m in seg_boxes.items():
             boxes[f] = m
             if m.source == "forward" and seg.forward_run:

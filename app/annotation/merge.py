@@ -59,12 +59,21 @@ so, and the straight line between the views before and after is the better guess
 head (before the first keyframe) and the tail (after the last) have nothing to interpolate
 towards and are left as they are.
 
-Why it is off by default (``bench/annotation_effort.py --dump/--replay``, docs/results.md):
-the benchmark's annotator corrects the first wrong frame, so the segments it leaves
-behind hold frames it has seen right, and a fallback there can only keep them or break
-them. On data/train it changed no correction; on data/eval it broke single frames that
-both passes had re-detected with a confident, right box (DragonBaby, Couple, Bird1). It is
-for the annotator who puts keyframes on both sides of an occlusion.
+**Sizes from the keyframes** (:func:`keyframe_sizes`, off by default: ``PUT
+.../workflow {"size": "keyframes"}``): a tracked segment's boxes keep the centres the
+merge gave them and take their width and height from the keyframes instead, linear
+between the segment's two (as interpolation would), the one keyframe's in the head and
+the tail. For annotations whose convention is a fixed box size (OTB's Bird1 and Bolt2
+are 31x37 and 34x64 on every frame), where a tracker that follows the target's outline
+(a bird folding its wings, a runner's stride) drifts out of IoU 0.5 on size alone. The
+sources stay the passes' (the position is theirs).
+
+Why the fallback is off by default (``bench/annotation_effort.py --dump/--replay``,
+docs/results.md): the benchmark's annotator corrects the first wrong frame, so the
+segments it leaves behind hold frames it has seen right, and a fallback there can only
+keep them or break them. On data/train it changed no correction; on data/eval it broke
+single frames that both passes had re-detected with a confident, right box (DragonBaby,
+Couple, Bird1). It is for the annotator who puts keyframes on both sides of an occlusion.
 """
 
 from __future__ import annotations
@@ -133,6 +142,31 @@ def interpolate(a: int, box_a: XYWH, b: int, box_b: XYWH) -> dict[int, MergedBox
 def hold(a: int, box: XYWH, end: int) -> dict[int, MergedBox]:
     """Frames after the last keyframe ``a`` up to ``end`` (exclusive): its box."""
     return {f: MergedBox(tuple(float(v) for v in box), "interpolated") for f in range(a + 1, end)}  # type: ignore[misc]
+
+
+def keyframe_sizes(
+    a: int,
+    box_a: XYWH | None,
+    b: int,
+    box_b: XYWH | None,
+    boxes: Mapping[int, MergedBox],
+) -> dict[int, MergedBox]:
+    """``boxes`` of the segment between keyframes ``a`` and ``b`` (``None``: no keyframe
+    there, the head or the tail) with the keyframes' width and height, linear in the frame
+    between two, each box keeping its centre and its source."""
+    if box_a is None and box_b is None:
+        return dict(boxes)
+    out = {}
+    for f, m in boxes.items():
+        if box_a is not None and box_b is not None:
+            t = (f - a) / (b - a)
+            w, h = _blend(box_a, box_b, t)[2:]
+        else:
+            w, h = (box_a or box_b)[2:]  # type: ignore[index]
+        x, y, bw, bh = m.box
+        cx, cy = x + bw / 2.0, y + bh / 2.0
+        out[f] = MergedBox((cx - w / 2.0, cy - h / 2.0, float(w), float(h)), m.source)
+    return out
 
 
 def doubtful(p: PassBox, threshold: float) -> bool:

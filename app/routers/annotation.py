@@ -54,6 +54,7 @@ def _workflow_out(wf: WorkflowRecord) -> WorkflowOut:
         learn_keyframes=wf.learn_keyframes,
         fallback=wf.fallback,
         params=dict(wf.params),
+        size=wf.size,
         revision=wf.revision,
     )
 
@@ -148,6 +149,7 @@ async def put_workflow(video_id: VideoId, body: WorkflowIn, services: ServicesDe
             body.learn_keyframes,
             body.fallback,
             params,
+            body.size,
         )
         m.sync(services, video, wf)  # keyframes stored before the workflow existed
     return _workflow_out(wf)

@@ -28,6 +28,14 @@ function reviewSection() {
           + "(the list: /api/tracker-params); empty: the server's. Segments tracked already keep theirs.",
       }, "parameters ",
         el("input", { type: "text", id: "wf-params", size: "30", placeholder: "e.g. lost_follow=0.3" })),
+      el("label", {
+        title: "tracked: each box as the tracker sized it; keyframes: each box keeps the tracked "
+          + "centre and takes the keyframes' size (a fixed-size annotation convention). "
+          + "Changes the merged track at once.",
+      }, "box size ",
+        el("select", { id: "wf-size", onchange: changeSize },
+          el("option", { value: "track" }, "tracked"),
+          el("option", { value: "keyframes" }, "keyframes'"))),
       el("button", { type: "button", id: "add-keyframe", onclick: addKeyframe },
         "Keyframe here (re-track segments)"),
       el("button", { type: "button", id: "delete-keyframe", onclick: deleteKeyframe },
@@ -64,9 +72,25 @@ async function addKeyframe() {
 async function putWorkflow(videoId) {
   const tracker = $("wf-tracker").value;
   const params = parseParams($("wf-params").value);
+  const size = $("wf-size").value;
   const wf = review.workflow;
-  if (wf && wf.tracker === tracker && paramsText(wf.params) === paramsText(params)) return;
-  review.workflow = await api("PUT", `/api/videos/${videoId}/workflow`, { tracker, params });
+  if (wf && wf.tracker === tracker && paramsText(wf.params) === paramsText(params)
+      && wf.size === size) return;
+  review.workflow = await api("PUT", `/api/videos/${videoId}/workflow`, { tracker, params, size });
+}
+
+// The box size applies to the merged track at once (no re-track): sent now when the video
+// is in the workflow, else with its first keyframe.
+async function changeSize() {
+  if (!state.video || !review.workflow) return;
+  try {
+    const size = $("wf-size").value;
+    review.workflow = await api("PUT", `/api/videos/${state.video.id}/workflow`, { size });
+    say("review-status", `box sizes: ${size === "track" ? "tracked" : "the keyframes'"}`);
+    await refreshReview(true);
+  } catch (err) {
+    say("review-status", err.message, true);
+  }
 }
 
 // The form shows the workflow's settings (or the defaults, before the video has one).
@@ -79,6 +103,7 @@ async function loadWorkflow(videoId) {
   }
   $("wf-tracker").value = review.workflow ? review.workflow.tracker : "timr-mt";
   $("wf-params").value = review.workflow ? paramsText(review.workflow.params) : "";
+  $("wf-size").value = review.workflow ? review.workflow.size : "track";
 }
 
 async function deleteKeyframe() {

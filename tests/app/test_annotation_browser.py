@@ -154,7 +154,8 @@ def test_debugger_review_folder_jumps_and_accepts(tmp_path, browser):
 def test_review_panel_parameters_reach_the_passes_and_a_typo_is_named(tmp_path, browser):
     """The panel's "parameters" field: a misspelt name is named under the panel and stores
     nothing; a right one becomes the workflow's ``params``, its TIMR passes' too, and the
-    field shows the workflow's own after a reload; changing only the tracker keeps them."""
+    field shows the workflow's own after a reload; changing only the tracker keeps them.
+    The "box size" select changes the workflow's ``size`` at once."""
     data, gt = _clip(tmp_path, seed=9)
     with (
         serve(app_settings(tmp_path / "data")) as base,
@@ -198,4 +199,12 @@ def test_review_panel_parameters_reach_the_passes_and_a_typo_is_named(tmp_path, 
         wf = http.get(f"/api/videos/{vid}/workflow").json()
         assert (wf["tracker"], wf["params"]) == ("timr-st", want)
         _wait_idle(http.get, vid)
+        # the box size applies at once: every frame takes the one keyframe's size
+        page.select_option("#wf-size", "keyframes")
+        page.locator("#review-status").get_by_text("the keyframes'").wait_for(timeout=60_000)
+        assert http.get(f"/api/videos/{vid}/workflow").json()["size"] == "keyframes"
+        track = http.get(f"/api/videos/{vid}/track", params={"format": "json"}).json()["track"]
+        assert len(track) == N
+        (key,) = http.get(f"/api/videos/{vid}/keyframes").json()
+        assert all(abs(e["box"][2] - key["box"][2]) < 1e-3 for e in track)
         assert not errors, errors

@@ -1,7 +1,8 @@
-"""The fallback through the API: where the target is hidden, both passes of a segment fail
-and the merged track interpolates those frames (``interpolated``) between the trusted boxes
-around them; ``PUT .../workflow {"fallback": false}`` gives the passes' merge back, and
-frames where a pass is sure are the same either way."""
+"""The merged track's options through the API. The fallback: where the target is hidden,
+both passes of a segment fail and the merged track interpolates those frames
+(``interpolated``) between the trusted boxes around them; ``PUT .../workflow {"fallback":
+false}`` gives the passes' merge back, and frames where a pass is sure are the same either
+way. Sizes from the keyframes (``{"size": "keyframes"}``)."""
 
 from __future__ import annotations
 
@@ -100,4 +101,62 @@ def test_an_old_database_keeps_its_workflows_without_the_fallback(tmp_path):
     store = Store(path)
     wf = store.get_workflow("v1")
     assert wf is not None and wf.fallback is False and wf.learn_keyframes == 2
+    store.close()
+
+
+def test_sizes_from_the_keyframes_keep_the_centres_and_an_old_database_gains_the_column(
+    tmp_path, clip
+):
+    """``PUT .../workflow {"size": "keyframes"}``: every tracked frame keeps its centre and
+    takes the keyframes' size (linear between two, the nearest one's in the head and the
+    tail), the sources stay; "track" gives the passes' boxes back."""
+    data, gt = clip
+    a, b = 2, 8
+    box_a, box_b = [float(v) for v in gt[a]], [float(v) for v in gt[b]]
+    box_b[2:] = [box_a[2] + 8.0, box_a[3] - 6.0]  # a different size at b
+    with running_app(tmp_path) as client:
+        vid = upload(client, data).json()["id"]
+        assert client.put(f"/api/videos/{vid}/workflow", json={}).json()["size"] == "track"
+        for f, box in ((a, box_a), (b, box_b)):
+            client.post(f"/api/videos/{vid}/keyframes", json={"frame": f, "box": box})
+        wait_idle(client, vid)
+        tracked = _track(client, vid)
+        wf = client.put(f"/api/videos/{vid}/workflow", json={"size": "keyframes"}).json()
+        assert wf["size"] == "keyframes"
+        sized = _track(client, vid)
+        assert sorted(sized) == sorted(tracked)
+        for f, e in sized.items():
+            t = tracked[f]
+            assert e["source"] == t["source"] and e["run"] == t["run"]
+            if f in (a, b):
+                assert e == t
+                continue
+            if f < a:  # the head: the first keyframe's size
+                w, h = box_a[2:]
+            elif f < b:
+                w, h = np.array(box_a[2:]) + (f - a) / (b - a) * (np.subtract(box_b, box_a)[2:])
+            else:  # the tail: the last one's
+                w, h = box_b[2:]
+            assert np.allclose(e["box"][2:], [w, h], atol=1e-3), f
+            centre = np.array(e["box"][:2]) + np.array(e["box"][2:]) / 2
+            assert np.allclose(centre, np.array(t["box"][:2]) + np.array(t["box"][2:]) / 2)
+        client.put(f"/api/videos/{vid}/workflow", json={"size": "track"})
+        assert _track(client, vid) == tracked
+        assert client.put(f"/api/videos/{vid}/workflow", json={"size": "x"}).status_code == 422
+    path = tmp_path / "old.db"
+    with sqlite3.connect(path) as c:  # the table as it was before the column
+        c.execute(
+            "CREATE TABLE annotation_workflows (video_id TEXT PRIMARY KEY, tracker TEXT NOT "
+            "NULL, seed INTEGER NOT NULL, weights TEXT NOT NULL, revision INTEGER NOT NULL "
+            "DEFAULT 0, created_at REAL NOT NULL, method TEXT NOT NULL DEFAULT 'track', "
+            "merge TEXT NOT NULL DEFAULT 'crossfade', learn_keyframes INTEGER NOT NULL, "
+            "fallback INTEGER NOT NULL DEFAULT 0, params TEXT NOT NULL DEFAULT '{}')"
+        )
+        c.execute(
+            "INSERT INTO annotation_workflows VALUES "
+            "('v1', 'timr-mt', 0, 'default', 3, 1.0, 'track', 'crossfade', 2, 0, '{}')"
+        )
+    store = Store(path)
+    wf = store.get_workflow("v1")
+    assert wf is not None and wf.size == "track"
     store.close()

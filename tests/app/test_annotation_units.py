@@ -16,6 +16,7 @@ from app.annotation.merge import (
     hold,
     interpolate,
     iou,
+    keyframe_sizes,
     merge_passes,
 )
 from app.annotation.review import frame_scores, pass_signals, review_list, signal_score
@@ -38,6 +39,23 @@ def test_interpolation_matches_hand_computed_boxes():
     assert interpolate(3, (0, 0, 1, 1), 4, (5, 5, 1, 1)) == {}
     held = hold(7, (1.0, 2.0, 3.0, 4.0), 10)
     assert sorted(held) == [8, 9] and held[9].box == (1.0, 2.0, 3.0, 4.0)
+
+
+def test_keyframe_sizes_keep_the_centres_and_take_the_keyframes_size():
+    boxes = {
+        11: MergedBox((100.0, 50.0, 20.0, 10.0), "forward"),  # centre (110, 55)
+        13: MergedBox((0.0, 0.0, 4.0, 4.0), "merged"),  # centre (2, 2)
+    }
+    # keyframes 10 (30x40) and 14 (50x20): 11 is a quarter of the way, 13 three quarters
+    out = keyframe_sizes(10, (0.0, 0.0, 30.0, 40.0), 14, (9.0, 9.0, 50.0, 20.0), boxes)
+    assert out[11] == MergedBox((110.0 - 17.5, 55.0 - 17.5, 35.0, 35.0), "forward")
+    assert out[13] == MergedBox((2.0 - 22.5, 2.0 - 12.5, 45.0, 25.0), "merged")
+    # the tail (no keyframe after) holds the last keyframe's size, the head the first's
+    tail = keyframe_sizes(10, (0.0, 0.0, 30.0, 40.0), 99, None, boxes)
+    assert tail[11].box == (95.0, 35.0, 30.0, 40.0)
+    head = keyframe_sizes(-1, None, 14, (9.0, 9.0, 50.0, 20.0), boxes)
+    assert head[13].box == (-23.0, -8.0, 50.0, 20.0)
+    assert keyframe_sizes(-1, None, 99, None, boxes) == boxes
 
 
 def test_iou():
