@@ -62,6 +62,16 @@ def _wait_keyframe(get: Callable[[str], httpx.Response], vid: str, frame: int) -
         time.sleep(0.1)
 
 
+def _open_panel(browser, base: str) -> tuple[object, list[str]]:
+    """A page on the landing page with the workflow panel shown, and its script errors."""
+    page = browser.new_page(viewport={"width": 1280, "height": 1000})
+    errors: list[str] = []
+    page.on("pageerror", lambda e: errors.append(str(e)))
+    page.goto(base + "/")
+    page.wait_for_selector("#review-section:not([hidden])", timeout=120_000)
+    return page, errors
+
+
 def test_review_panel_keyframe_jump_and_accept(tmp_path, browser):
     data, gt = _clip(tmp_path, seed=7)
     with (
@@ -69,11 +79,7 @@ def test_review_panel_keyframe_jump_and_accept(tmp_path, browser):
         httpx.Client(base_url=base, timeout=60) as http,
     ):
         vid = http.post("/api/videos?wait=true", files={"file": ("clip.mp4", data)}).json()["id"]
-        page = browser.new_page(viewport={"width": 1280, "height": 1000})
-        errors: list[str] = []
-        page.on("pageerror", lambda e: errors.append(str(e)))
-        page.goto(base + "/")
-        page.wait_for_selector("#review-section:not([hidden])", timeout=120_000)
+        page, errors = _open_panel(browser, base)
         page.select_option("#wf-tracker", "csrt")
         for key, value in zip(("x", "y", "w", "h"), gt[0], strict=True):
             page.fill(f"#box-{key}", str(value))
@@ -162,11 +168,7 @@ def test_review_panel_parameters_reach_the_passes_and_a_typo_is_named(tmp_path, 
         httpx.Client(base_url=base, timeout=60) as http,
     ):
         vid = http.post("/api/videos?wait=true", files={"file": ("clip.mp4", data)}).json()["id"]
-        page = browser.new_page(viewport={"width": 1280, "height": 1000})
-        errors: list[str] = []
-        page.on("pageerror", lambda e: errors.append(str(e)))
-        page.goto(base + "/")
-        page.wait_for_selector("#review-section:not([hidden])", timeout=120_000)
+        page, errors = _open_panel(browser, base)
         for key, value in zip(("x", "y", "w", "h"), gt[0], strict=True):
             page.fill(f"#box-{key}", str(value))
         page.fill("#wf-params", "lost_folow=0.3")

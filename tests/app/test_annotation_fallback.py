@@ -85,28 +85,34 @@ def test_hidden_frames_are_interpolated_and_the_switch_turns_it_off(tmp_path, cl
         assert client.put(f"/api/videos/{vid}/workflow", json={"fallback": "x"}).status_code == 422
 
 
-def test_an_old_database_keeps_its_workflows_without_the_fallback(tmp_path):
+@pytest.mark.parametrize(
+    ("columns", "values"),
+    [
+        ("", ""),  # before the fallback
+        (", fallback INTEGER NOT NULL DEFAULT 0, params TEXT NOT NULL DEFAULT '{}'", ", 0, '{}'"),
+    ],
+)
+def test_an_old_database_keeps_its_workflows_and_gains_the_new_columns(tmp_path, columns, values):
     path = tmp_path / "timr.db"
-    with sqlite3.connect(path) as c:  # the table as it was before the fallback
+    with sqlite3.connect(path) as c:  # the table as it was before the later columns
         c.execute(
             "CREATE TABLE annotation_workflows (video_id TEXT PRIMARY KEY, tracker TEXT NOT "
             "NULL, seed INTEGER NOT NULL, weights TEXT NOT NULL, revision INTEGER NOT NULL "
             "DEFAULT 0, created_at REAL NOT NULL, method TEXT NOT NULL DEFAULT 'track', "
-            "merge TEXT NOT NULL DEFAULT 'crossfade', learn_keyframes INTEGER NOT NULL)"
+            f"merge TEXT NOT NULL DEFAULT 'crossfade', learn_keyframes INTEGER NOT NULL{columns})"
         )
         c.execute(
             "INSERT INTO annotation_workflows VALUES "
-            "('v1', 'timr-mt', 0, 'default', 3, 1.0, 'track', 'crossfade', 2)"
+            f"('v1', 'timr-mt', 0, 'default', 3, 1.0, 'track', 'crossfade', 2{values})"
         )
     store = Store(path)
     wf = store.get_workflow("v1")
     assert wf is not None and wf.fallback is False and wf.learn_keyframes == 2
+    assert wf.params == () and wf.size == "track"
     store.close()
 
 
-def test_sizes_from_the_keyframes_keep_the_centres_and_an_old_database_gains_the_column(
-    tmp_path, clip
-):
+def test_sizes_from_the_keyframes_keep_the_centres(tmp_path, clip):
     """``PUT .../workflow {"size": "keyframes"}``: every tracked frame keeps its centre and
     takes the keyframes' size (linear between two, the nearest one's in the head and the
     tail), the sources stay; "track" gives the passes' boxes back."""
@@ -143,20 +149,3 @@ def test_sizes_from_the_keyframes_keep_the_centres_and_an_old_database_gains_the
         client.put(f"/api/videos/{vid}/workflow", json={"size": "track"})
         assert _track(client, vid) == tracked
         assert client.put(f"/api/videos/{vid}/workflow", json={"size": "x"}).status_code == 422
-    path = tmp_path / "old.db"
-    with sqlite3.connect(path) as c:  # the table as it was before the column
-        c.execute(
-            "CREATE TABLE annotation_workflows (video_id TEXT PRIMARY KEY, tracker TEXT NOT "
-            "NULL, seed INTEGER NOT NULL, weights TEXT NOT NULL, revision INTEGER NOT NULL "
-            "DEFAULT 0, created_at REAL NOT NULL, method TEXT NOT NULL DEFAULT 'track', "
-            "merge TEXT NOT NULL DEFAULT 'crossfade', learn_keyframes INTEGER NOT NULL, "
-            "fallback INTEGER NOT NULL DEFAULT 0, params TEXT NOT NULL DEFAULT '{}')"
-        )
-        c.execute(
-            "INSERT INTO annotation_workflows VALUES "
-            "('v1', 'timr-mt', 0, 'default', 3, 1.0, 'track', 'crossfade', 2, 0, '{}')"
-        )
-    store = Store(path)
-    wf = store.get_workflow("v1")
-    assert wf is not None and wf.size == "track"
-    store.close()
