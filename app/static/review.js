@@ -178,6 +178,7 @@ async function refreshReview(force = false) {
   }
   const segs = await api("GET", `/api/videos/${v.id}/segments`);
   const inWorkflow = segs.segments.length > 0 || segs.revision > 0;
+  if (inWorkflow && !review.workflow) await loadWorkflow(v.id); // put there by another client
   if (!force && !segs.busy && !review.busy && segs.revision === review.revision) return;
   review.segments = segs.segments;
   review.busy = segs.busy;
