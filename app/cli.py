@@ -62,8 +62,8 @@ from tracker_core.peers import PEERS
 from tracker_core.runner import boxes_xywh, create_tracker, trace_header, track_sequence
 from tracker_core.synthetic import SyntheticConfig, make_sequence
 from tracker_core.trace import FrameTrace, TraceHeader, TraceWriter
-from tracker_core.training.cli import add_fit_head_parser, add_soup_parser
 from tracker_core.training.cli import add_parser as add_train_parser
+from tracker_core.training.cli import add_soup_parser
 
 log = logging.getLogger("timr")
 
@@ -411,7 +411,6 @@ def build_parser() -> argparse.ArgumentParser:
     _add_compare(sub)
     add_train_parser(sub)
     add_soup_parser(sub)
-    add_fit_head_parser(sub)
     from tracker_core.layerdrop.cli import add_parser as add_fasttrain
 
     add_fasttrain(sub)

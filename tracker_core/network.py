@@ -54,10 +54,6 @@ class ModelConfig:
     # the trunk's last blocks fine-tuned offline (their weights in the checkpoint; lite0)
     tuned_blocks: int = 0
     n_domains: int = 1
-    # its transform head (domain 0) is a generic one fitted offline on every training
-    # domain over the frozen conv4-fc5 (tracker_core.training.head): a tracker may start its
-    # first frame from it instead of a fresh head (TrackerParams.init_transform_head)
-    transform_head: bool = False
     fc_dim: int = 512
     dropout: float = 0.5  # MDNet's dropout before fc5 and the heads
     lrn_size: int = 5  # VGG-M / MDNet LRN
@@ -367,22 +363,16 @@ def build_network(checkpoint: Checkpoint, mode: Mode | None = None) -> TIMRNet:
     """A network from a checkpoint, with one fresh head set for online tracking.
 
     Only the shared layers (conv1-fc5) are taken from the checkpoint: online tracking
-    starts every sequence with new fc6-fc9 (Algorithm 1), in the requested ``mode``. A
-    fitted transform head (``ModelConfig.transform_head``) comes along in its own mode
-    (the tracker decides whether to start from it).
+    starts every sequence with new fc6-fc9 (Algorithm 1), in the requested ``mode``.
     """
-    mode = mode or checkpoint.config.mode
-    fitted = checkpoint.config.transform_head and mode == checkpoint.config.mode
-    config = dataclasses.replace(checkpoint.config, n_domains=1, mode=mode, transform_head=fitted)
+    config = dataclasses.replace(
+        checkpoint.config, n_domains=1, mode=mode or checkpoint.config.mode
+    )
     net = TIMRNet(config)
-    keep = ("transform_heads.0.",) if fitted else ()
     shared = {
         k: v
         for k, v in checkpoint.state_dict.items()
-        if k.startswith(keep)
-        or (
-            not k.endswith("_heads") and not k.startswith(("transform_heads.", "confidence_heads."))
-        )
+        if not k.endswith("_heads") and not k.startswith(("transform_heads.", "confidence_heads."))
     }
     missing, _ = net.load_state_dict(shared, strict=False)
     not_heads = [k for k in missing if not k.startswith(("transform_heads.", "confidence_heads."))]

@@ -97,13 +97,6 @@ class TrackerParams:
     # conv4-fc9 are trained for 30 iterations in the thesis, from offline-trained conv4-fc5;
     # from a random conv4-fc5 (no offline training) 60 is what tracked (ours, see lr_init).
     init_iterations: int = 60
-    # ours (issue 12 round 21): with a checkpoint that carries a generic transform head
-    # fitted offline over its frozen conv4-fc5 on every training domain (``timr fit-head``,
-    # ModelConfig.transform_head), the first frame trains the Transformation-Net from that
-    # head instead of a fresh N(0, 0.01) one (ADNet keeps its offline action layers; which
-    # way a box should move is not specific to one target). The Confidence-Net starts
-    # fresh either way. False, or a checkpoint without one: fresh heads (the thesis).
-    init_transform_head: bool = False
     init_transform_batch: int = 162  # 6 x 27 composite transformations per iteration
     init_transform_pool: int = 486  # ours: samples drawn once, batches drawn from them
     init_positives: int = 200  # ours (py-MDNet: 500); IoU >= 0.7

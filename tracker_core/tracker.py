@@ -136,11 +136,6 @@ class TIMRTracker:
         # torch randomness of this run (fresh heads, dropout masks) from its own generator.
         self._torch_rng = torch.Generator().manual_seed(seed)
         self._trainer.dropout_generator = self._torch_rng
-        # init_transform_head: the checkpoint's fitted transform head, every first frame's start
-        self._fitted_head: dict[str, torch.Tensor] | None = None
-        if self.params.init_transform_head and net.config.transform_head:
-            head = net.transform_heads[0].state_dict()
-            self._fitted_head = {k: v.detach().clone() for k, v in head.items()}
         self._box: np.ndarray | None = None
         self._frame_size = (0, 0)
         self._frame_index = -1
@@ -297,9 +292,7 @@ class TIMRTracker:
         self._frame_size = (w, h)
         if self._pending is not None:  # re-initialised while an update was in flight
             self._apply_pending(index)
-        self._trainer.reset_heads(self._torch_rng)  # the same draws with a fitted head too
-        if self._fitted_head is not None:
-            self._trainer.transform_heads[0].load_state_dict(self._fitted_head)
+        self._trainer.reset_heads(self._torch_rng)
         target = clip_cxcywh(box.to_array(), w, h)[0]
         ff = _FrameFeatures(img, target, [])
         t0 = time.perf_counter()

@@ -120,56 +120,9 @@ def add_soup_parser(sub: argparse._SubParsersAction[argparse.ArgumentParser]) ->
     so.set_defaults(func=cmd_soup)
 
 
-def add_fit_head_parser(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
-    fh = sub.add_parser(
-        "fit-head",
-        help="fit a generic transform head to a trained checkpoint (init_transform_head)",
-        description="Fit one transform head (fc6-fc8) on every training domain of a "
-        "checkpoint's own training run, over its frozen conv4-fc5 and trunk, and write the "
-        "checkpoint with it (ModelConfig.transform_head): trackers with --set "
-        "init_transform_head=true start each first frame from it.",
-    )
-    fh.add_argument("checkpoint", type=Path, help="a `timr train` or `timr soup` checkpoint")
-    fh.add_argument(
-        "--data",
-        type=Path,
-        action="append",
-        required=True,
-        help="the checkpoint's training root(s), as given to `timr train`; repeatable",
-    )
-    fh.add_argument("--out", type=Path, required=True, help="the checkpoint with the head (.pt)")
-    fh.add_argument("--visits", type=int, default=1500, help="SGD steps (81 samples each)")
-    fh.add_argument("--lr", type=float, default=0.01)
-    fh.add_argument("--seed", type=int, default=0)
-    fh.set_defaults(func=cmd_fit_head)
-
-
-def cmd_fit_head(args: argparse.Namespace) -> int:
-    from tracker_core.training.head import fit_head
-
-    try:
-        fit = fit_head(
-            args.checkpoint,
-            args.data,
-            args.out,
-            visits=args.visits,
-            lr=args.lr,
-            seed=args.seed,
-            command=_command(),
-        )
-    except (ValueError, FileNotFoundError) as exc:
-        print(f"error: {exc}", file=sys.stderr)
-        return 2
-    print(f"wrote {args.out}: accuracy {fit.accuracy:.3f} per group, {fit.seconds:.0f} s")
-    return 0
-
-
-_COMMANDS = (["train"], ["soup"], ["fit-head"])
-
-
 def _command() -> str:
     """The command line, for checkpoint metadata (empty when not run as `timr ...`)."""
-    return "timr " + shlex.join(sys.argv[1:]) if sys.argv[1:2] in _COMMANDS else ""
+    return "timr " + shlex.join(sys.argv[1:]) if sys.argv[1:2] in (["train"], ["soup"]) else ""
 
 
 def cmd_soup(args: argparse.Namespace) -> int:
