@@ -80,6 +80,7 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
+from app.annotation.merge import iou  # noqa: E402
 from bench._server import Server  # noqa: E402
 from tests.clips import FAST_PARAMS  # noqa: E402
 from tracker_core.datasets import ImageFolderFrames, Sequence, find_sequences  # noqa: E402
@@ -127,17 +128,6 @@ def tracker_overrides(items: list[str]) -> dict[str, Any]:
     changes = parse_overrides(items)
     with_changes(TrackerParams(), changes)
     return changes
-
-
-def iou(a: Any, b: Any) -> float:
-    ax, ay, aw, ah = (float(v) for v in a)
-    bx, by, bw, bh = (float(v) for v in b)
-    iw = min(ax + aw, bx + bw) - max(ax, bx)
-    ih = min(ay + ah, by + bh) - max(ay, by)
-    if iw <= 0 or ih <= 0:
-        return 0.0
-    inter = iw * ih
-    return inter / (aw * ah + bw * bh - inter)
 
 
 def valid_gt(gt: np.ndarray) -> list[int]:

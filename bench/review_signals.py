@@ -37,21 +37,24 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from app.annotation.merge import PassBox  # noqa: E402
+from app.annotation.merge import PassBox, iou  # noqa: E402
 from tracker_core.datasets import find_sequences  # noqa: E402
 
 IOU_OK = 0.5
 
 
-def _iou(a: Any, b: Any) -> float:
-    ax, ay, aw, ah = (float(v) for v in a)
-    bx, by, bw, bh = (float(v) for v in b)
-    iw = min(ax + aw, bx + bw) - max(ax, bx)
-    ih = min(ay + ah, by + bh) - max(ay, by)
-    if iw <= 0 or ih <= 0:
-        return 0.0
-    inter = iw * ih
-    return inter / (aw * ah + bw * bh - inter)
+def _pass_boxes(rows: list[dict[str, Any]]) -> dict[int, PassBox]:
+    """A pass's dumped rows -> its boxes by frame, as the review list reads them."""
+    return {
+        r["frame"]: PassBox(
+            tuple(r["box"]),
+            float(r["confidence"]),
+            bool(r["failed"]),
+            bool(r["redetected"]),
+            None if r["tracked_box"] is None else tuple(r["tracked_box"]),
+        )
+        for r in rows
+    }
 
 
 def _xywh(cxcywh: Any) -> list[float]:
@@ -101,7 +104,7 @@ def collect(args: argparse.Namespace) -> int:
                             continue
                         ft = tracker.track(frame, index)
                         box = _xywh(ft.box)
-                        iou = _iou(box, gt[index]) if ok[index] else None
+                        overlap = iou(box, gt[index]) if ok[index] else None
                         rows.append(
                             {
                                 "seq": seq.name,
@@ -121,10 +124,10 @@ def collect(args: argparse.Namespace) -> int:
                                 "first_confidence": ft.iterations[0].confidence
                                 if ft.iterations
                                 else None,
-                                "iou": iou,
+                                "iou": overlap,
                             }
                         )
-                        if first_wrong is None and iou is not None and iou < IOU_OK:
+                        if first_wrong is None and overlap is not None and overlap < IOU_OK:
                             first_wrong = index
                         if (
                             keys  # the first pass runs to the end: the review list's first state
@@ -222,16 +225,7 @@ def list_level(
         if rows[0].get("first_pass") is False or any(s == seq for s in out):
             continue
         rows = sorted(rows, key=lambda r: r["frame"])
-        fwd = {
-            r["frame"]: PassBox(
-                tuple(r["box"]),
-                float(r["confidence"]),
-                bool(r["failed"]),
-                bool(r["redetected"]),
-                None if r["tracked_box"] is None else tuple(r["tracked_box"]),
-            )
-            for r in rows
-        }
+        fwd = _pass_boxes(rows)
         track = {f: MergedBox(p.box, "forward") for f, p in fwd.items()}
         track[start] = MergedBox(tuple(rows[0]["start_box"]), "user")
         items = review_list(track, fwd, {}, {start})
@@ -282,16 +276,7 @@ def walk(
     rows_out = []
     for (seq, start), rows in sorted(passes.items()):
         rows = sorted(rows, key=lambda r: r["frame"])
-        fwd = {
-            r["frame"]: PassBox(
-                tuple(r["box"]),
-                float(r["confidence"]),
-                bool(r["failed"]),
-                bool(r["redetected"]),
-                None if r["tracked_box"] is None else tuple(r["tracked_box"]),
-            )
-            for r in rows
-        }
+        fwd = _pass_boxes(rows)
         wrong = [r["frame"] for r in rows if r["iou"] is not None and r["iou"] < IOU_OK]
         keys = {start: tuple(rows[0]["start_box"])}
         accepts, hit = 0, None
@@ -355,16 +340,7 @@ def analyse(args: argparse.Namespace) -> int:
     for (seq, start), rows in sorted(passes.items()):
         rows.sort(key=lambda r: r["frame"])
         key_box = tuple(rows[0]["start_box"])
-        boxes = {
-            r["frame"]: PassBox(
-                tuple(r["box"]),
-                float(r["confidence"]),
-                bool(r["failed"]),
-                bool(r["redetected"]),
-                None if r["tracked_box"] is None else tuple(r["tracked_box"]),
-            )
-            for r in rows
-        }
+        boxes = _pass_boxes(rows)
         sig = pass_signals(boxes, start, key_box)
         for r in rows:
             if r["iou"] is None:

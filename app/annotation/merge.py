@@ -79,7 +79,7 @@ Couple, Bird1). It is for the annotator who puts keyframes on both sides of an o
 from __future__ import annotations
 
 import math
-from collections.abc import Mapping
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from typing import Literal
 
@@ -116,14 +116,16 @@ class MergedBox:
     source: Source
 
 
-def iou(a: XYWH, b: XYWH) -> float:
-    ax2, ay2, bx2, by2 = a[0] + a[2], a[1] + a[3], b[0] + b[2], b[1] + b[3]
-    iw = min(ax2, bx2) - max(a[0], b[0])
-    ih = min(ay2, by2) - max(a[1], b[1])
+def iou(a: Sequence[float], b: Sequence[float]) -> float:
+    """IoU of two x, y, w, h boxes (any numbers: a Python float back)."""
+    ax, ay, aw, ah = (float(v) for v in a)
+    bx, by, bw, bh = (float(v) for v in b)
+    iw = min(ax + aw, bx + bw) - max(ax, bx)
+    ih = min(ay + ah, by + bh) - max(ay, by)
     if iw <= 0 or ih <= 0:
         return 0.0
     inter = iw * ih
-    union = a[2] * a[3] + b[2] * b[3] - inter
+    union = aw * ah + bw * bh - inter
     return inter / union if union > 0 else 0.0
 
 
