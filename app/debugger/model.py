@@ -145,8 +145,11 @@ def find_failures(
 ) -> list[Failure]:
     """The frames worth a look, in frame order: final confidence below the threshold,
     re-detection ran, the box jumped from the previous traced frame, or (with ground truth)
-    IoU fell below ``iou_floor`` where the previous frame was at or above it."""
+    IoU fell below ``iou_floor`` where the previous frame was at or above it. A trace
+    without a single finite confidence is a tracker that has none (CSRT and the other
+    peers): confidence is no reason there, or every frame would be listed."""
     thr = criteria.threshold if criteria.threshold is not None else threshold
+    scored = any(math.isfinite(ft.confidence) for ft in frames.values())
     out: list[Failure] = []
     prev_box: XYWH | None = None
     prev_iou: float | None = None
@@ -155,7 +158,7 @@ def find_failures(
         ft = frames[index]
         box = cxcywh_to_xywh(ft.box)
         reasons: list[str] = []
-        if not ft.confidence >= thr:  # NaN counts as low
+        if scored and not ft.confidence >= thr:  # NaN counts as low
             reasons.append("low confidence")
         if ft.redetection is not None:
             reasons.append("re-detection")

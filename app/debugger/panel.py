@@ -9,16 +9,18 @@ handler in its own module.
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Any
+from typing import Any, get_args
 
 import numpy as np
 import viser
 import viser.uplot
 
+from app.db import BoxSize
 from app.debugger.model import probability_html
 
 NO_RUN = "(no run)"
 NO_COMPARE = "(none)"
+BOX_SIZES: tuple[str, ...] = get_args(BoxSize)
 
 
 @dataclass
@@ -58,6 +60,7 @@ class Panel:
     review_info: Any  # the segment workflow's review list (app.debugger.review_panel)
     review_keyframe: Any
     review_accept: Any
+    review_size: Any
     review_folder: Any
 
     @property
@@ -148,5 +151,13 @@ def build_panel(gui: viser.GuiApi, backend_url: str) -> Panel:
         w["review_info"] = gui.add_markdown("no video in the segment workflow")
         w["review_keyframe"] = gui.add_button("Keyframe here (re-track segments)")
         w["review_accept"] = gui.add_button("Accept this frame")
+        w["review_size"] = gui.add_dropdown(
+            "Box size",
+            BOX_SIZES,
+            initial_value="track",
+            hint="the merged track's box sizes: 'track' (the passes') or 'keyframes' (each "
+            "box keeps its centre and takes the keyframes' width and height, linear between "
+            "a segment's two); nothing is re-tracked",
+        )
         w["review_folder"] = gui.add_folder("Frames to check", expand_by_default=True)
     return Panel(**w)

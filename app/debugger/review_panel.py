@@ -1,7 +1,9 @@
 """The debugger's "Review list" folder (the segment workflow, :mod:`app.annotation`): the
 frames to check, ranked, one button each (a click jumps there); "Accept this frame" makes
 the current frame's merged box a keyframe; "Keyframe here" stores the dragged box as a
-keyframe, re-tracking only its neighbouring segments. The widgets are built by
+keyframe, re-tracking only its neighbouring segments; "Box size" sets the workflow's
+``size`` (the merged track's box sizes, as "Accept this frame" and the track download
+take them: the passes' or the keyframes'). The widgets are built by
 :func:`app.debugger.panel.build_panel`; the session makes one :class:`ReviewPanel` and
 calls :meth:`ReviewPanel.tick` from its poll."""
 
@@ -14,7 +16,9 @@ from app.debugger.control import rejection_note, require_selection
 from app.errors import ApiError
 
 if TYPE_CHECKING:
+    from app.db import BoxSize, VideoRecord
     from app.debugger.session import Session
+    from app.deps import Services
 
 MAX_ITEMS = 20
 EVERY_TICKS = 5  # the session ticks every 0.4 s: about every 2 s
@@ -29,6 +33,7 @@ class ReviewPanel:
         p, g = session.panel, session._guarded
         p.review_keyframe.on_click(g(self.keyframe_here))
         p.review_accept.on_click(g(self.accept_here))
+        p.review_size.on_update(g(self.set_size))
 
     def _in_workflow(self) -> bool:
         video = self.s.video
@@ -59,6 +64,17 @@ class ReviewPanel:
         s.notify(f"frame {s.frame} accepted as a keyframe")
         self.refresh(force=True)
 
+    def set_size(self) -> None:
+        """Put the video in the workflow if it is not yet (as ``PUT .../workflow`` does) with
+        the chosen box size; the merged track reads it, so nothing is re-tracked."""
+        s = self.s
+        if s.video is None:
+            raise ApiError(422, "no video selected")
+        size = s.panel.review_size.value
+        s.host.call(_put_size, s.services, s.video, size)
+        s.notify(f"box sizes from the {'keyframes' if size == 'keyframes' else 'passes'}")
+        self.refresh(force=True)
+
     def items(self) -> list[m.ReviewItem]:
         if not self._in_workflow():
             return []
@@ -72,6 +88,11 @@ class ReviewPanel:
 
     def refresh(self, force: bool = False) -> None:
         s = self.s
+        wf = None if s.video is None else m.get_workflow(s.services, s.video)
+        size = "track" if wf is None else wf.size
+        if s.panel.review_size.value != size:  # another client, or another video
+            with s.quiet():
+                s.panel.review_size.value = size
         items = self.items()
         key = (s.video.id if s.video else None, tuple((i.frame, i.score) for i in items))
         if key == self.shown and not force:
@@ -80,7 +101,7 @@ class ReviewPanel:
         for button in self.buttons:
             button.remove()
         self.buttons = []
-        if not self._in_workflow():
+        if wf is None:
             s.panel.review_info.content = "no video in the segment workflow (add a keyframe)"
             return
         s.panel.review_info.content = (
@@ -94,3 +115,8 @@ class ReviewPanel:
                 button = s.client.gui.add_button(label)
                 button.on_click(s._guarded(lambda f=item.frame: s.set_frame(f)))
                 self.buttons.append(button)
+
+
+def _put_size(services: Services, video: VideoRecord, size: BoxSize) -> None:
+    with services.annotation.editing(video.id):
+        m.sync(services, video, m.ensure_workflow(services, video, size=size))

@@ -1,7 +1,7 @@
 """The landing page's segment-workflow panel (app/static/review.js) in headless Chromium,
 on a real loopback server with a 640x480 video: add a keyframe, watch the segments track,
 jump to a review-list frame with one click, accept it as a keyframe; the panel's tracker
-parameters.
+parameters; the debugger's review folder (jump, accept, box size).
 
 Needs Debian's ``/usr/bin/chromium`` and ``playwright`` (skipped with the reason when
 either is missing). Screenshot: ``$TIMR_TEST_ARTIFACTS/annotation_review.png``."""
@@ -59,6 +59,13 @@ def _wait_keyframe(get: Callable[[str], httpx.Response], vid: str, frame: int) -
     deadline = time.monotonic() + 120
     while frame not in [k["frame"] for k in get(f"/api/videos/{vid}/keyframes").json()]:
         assert time.monotonic() < deadline, "accept did not make a keyframe"
+        time.sleep(0.1)
+
+
+def _wait_for(condition: Callable[[], bool], seconds: float = 60) -> None:
+    deadline = time.monotonic() + seconds
+    while not condition():
+        assert time.monotonic() < deadline, "timed out"
         time.sleep(0.1)
 
 
@@ -155,6 +162,13 @@ def test_debugger_review_folder_jumps_and_accepts(tmp_path, browser):
         page.screenshot(path=str(ARTIFACTS / "annotation_review_debugger.png"))
         page.get_by_role("button", name="Accept this frame").click(timeout=120_000)
         _wait_keyframe(client.get, vid, top["frame"])
+        # "Box size" sets the workflow's size; a change by another client shows up in it
+        panel = session.panel
+        page.locator(f"[id='{panel.review_size._impl.uuid}']").click()
+        page.get_by_role("option", name="keyframes").click()
+        _wait_for(lambda: client.get(f"/api/videos/{vid}/workflow").json()["size"] == "keyframes")
+        client.put(f"/api/videos/{vid}/workflow", json={"size": "track"})
+        _wait_for(lambda: panel.review_size.value == "track")
 
 
 def test_review_panel_parameters_reach_the_passes_and_a_typo_is_named(tmp_path, browser):

@@ -220,6 +220,17 @@ def test_failures_of_crafted_trace():
     assert {f.frame: f.reasons for f in find_failures(found, 0.5)}[3] == ("frame-wide find",)
 
 
+def test_a_tracker_without_confidence_lists_no_low_confidence():
+    """A peer's trace (CSRT: every confidence NaN) lists its jumps, not every frame; one
+    NaN among scored frames still counts as low."""
+    frames = {f.index: f for f in crafted_frames()}
+    unscored = {i: dataclasses.replace(f, confidence=math.nan) for i, f in frames.items()}
+    by_frame = {f.frame: f.reasons for f in find_failures(unscored, 0.5)}
+    assert by_frame == {6: ("re-detection",), 9: ("box jump",)}
+    one = {**frames, 2: dataclasses.replace(frames[2], confidence=math.nan)}
+    assert {f.frame: f.reasons for f in find_failures(one, 0.5)}[2] == ("low confidence",)
+
+
 def test_iou_collapse_needs_ground_truth():
     frames = {f.index: f for f in crafted_frames(jump=99)}
     gt = np.array([list(f.box_xywh()) for f in frames.values()])
