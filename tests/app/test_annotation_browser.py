@@ -11,6 +11,7 @@ from __future__ import annotations
 import os
 import time
 from collections.abc import Callable, Iterator
+from contextlib import contextmanager
 from pathlib import Path
 
 import httpx
@@ -79,17 +80,27 @@ def _open_panel(browser, base: str) -> tuple[object, list[str]]:
     return page, errors
 
 
-def test_review_panel_keyframe_jump_and_accept(tmp_path, browser):
-    data, gt = _clip(tmp_path, seed=7)
+@contextmanager
+def _panel_on_clip(
+    tmp_path: Path, browser, seed: int
+) -> Iterator[tuple[object, list[str], httpx.Client, str]]:
+    """A server with an N-frame 640x480 clip uploaded, the landing page's workflow panel open
+    on it and the clip's first ground-truth box typed in: (page, script errors, client, id)."""
+    data, gt = _clip(tmp_path, seed=seed)
     with (
         serve(app_settings(tmp_path / "data")) as base,
         httpx.Client(base_url=base, timeout=60) as http,
     ):
         vid = http.post("/api/videos?wait=true", files={"file": ("clip.mp4", data)}).json()["id"]
         page, errors = _open_panel(browser, base)
-        page.select_option("#wf-tracker", "csrt")
         for key, value in zip(("x", "y", "w", "h"), gt[0], strict=True):
             page.fill(f"#box-{key}", str(value))
+        yield page, errors, http, vid
+
+
+def test_review_panel_keyframe_jump_and_accept(tmp_path, browser):
+    with _panel_on_clip(tmp_path, browser, seed=7) as (page, errors, http, vid):
+        page.select_option("#wf-tracker", "csrt")
         page.click("#add-keyframe")
         page.wait_for_function(
             "document.querySelector('#segments tbody') && "
@@ -176,15 +187,7 @@ def test_review_panel_parameters_reach_the_passes_and_a_typo_is_named(tmp_path, 
     nothing; a right one becomes the workflow's ``params``, its TIMR passes' too, and the
     field shows the workflow's own after a reload; changing only the tracker keeps them.
     The "box size" select changes the workflow's ``size`` at once."""
-    data, gt = _clip(tmp_path, seed=9)
-    with (
-        serve(app_settings(tmp_path / "data")) as base,
-        httpx.Client(base_url=base, timeout=60) as http,
-    ):
-        vid = http.post("/api/videos?wait=true", files={"file": ("clip.mp4", data)}).json()["id"]
-        page, errors = _open_panel(browser, base)
-        for key, value in zip(("x", "y", "w", "h"), gt[0], strict=True):
-            page.fill(f"#box-{key}", str(value))
+    with _panel_on_clip(tmp_path, browser, seed=9) as (page, errors, http, vid):
         page.fill("#wf-params", "lost_folow=0.3")
         page.click("#add-keyframe")
         page.locator("#review-status").get_by_text("did you mean lost_follow").wait_for(
