@@ -312,9 +312,10 @@ class WorkflowIn(_Strict):
     )
     size: BoxSize | None = Field(
         None,
-        description="tracked segments' box sizes: 'track' (the passes', the default) or "
+        description="tracked segments' box sizes: 'track' (the passes', the default), "
         "'keyframes' (each box keeps its centre and takes the keyframes' width and height, "
-        "linear between a segment's two: a fixed-size annotation convention)",
+        "linear between a segment's two: a fixed-size annotation convention) or 'auto' (the "
+        "keyframes' while two or more keyframes all have one size, else the passes')",
     )
 
 
