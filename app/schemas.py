@@ -353,6 +353,7 @@ class SegmentOut(BaseModel):
 
 class SegmentsOut(BaseModel):
     video_id: str
+    workflow: bool = Field(description="the video is in the workflow (GET .../workflow answers)")
     revision: int
     busy: bool = Field(description="some segment is queued or running")
     segments: list[SegmentOut]

@@ -214,6 +214,7 @@ def list_segments(video_id: VideoId, services: ServicesDep) -> SegmentsOut:
     states = _states(services, video)
     return SegmentsOut(
         video_id=video.id,
+        workflow=wf is not None,
         revision=0 if wf is None else wf.revision,
         busy=_busy(states),
         segments=[_segment_out(s) for s in states],

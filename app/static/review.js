@@ -96,14 +96,11 @@ async function changeSize() {
   }
 }
 
-// The form shows the workflow's settings (or the defaults, before the video has one).
+// The form shows the workflow's settings (or the defaults, before the video has one): read
+// only once the segments say there is one, so that a video not in the workflow asks nothing
+// that answers 404.
 async function loadWorkflow(videoId) {
-  review.workflow = null;
-  try {
-    review.workflow = await api("GET", `/api/videos/${videoId}/workflow`);
-  } catch (err) {
-    if (err.status !== 404) throw err; // 404: not in the workflow yet
-  }
+  review.workflow = videoId ? await api("GET", `/api/videos/${videoId}/workflow`) : null;
   $("wf-tracker").value = review.workflow ? review.workflow.tracker : "timr-mt";
   $("wf-params").value = review.workflow ? paramsText(review.workflow.params) : "";
   $("wf-size").value = review.workflow ? review.workflow.size : "track";
@@ -177,11 +174,11 @@ async function refreshReview(force = false) {
   if (v.id !== review.videoId) {
     Object.assign(review, { videoId: v.id, revision: -1, segments: [], items: [], track: new Map() });
     force = true;
-    await loadWorkflow(v.id);
+    await loadWorkflow(null);
   }
   const segs = await api("GET", `/api/videos/${v.id}/segments`);
-  const inWorkflow = segs.segments.length > 0 || segs.revision > 0;
-  if (inWorkflow && !review.workflow) await loadWorkflow(v.id); // put there by another client
+  const inWorkflow = segs.workflow;
+  if (inWorkflow && !review.workflow) await loadWorkflow(v.id); // new here, or by another client
   if (!force && !segs.busy && !review.busy && segs.revision === review.revision) return;
   review.segments = segs.segments;
   review.busy = segs.busy;

@@ -44,8 +44,10 @@ def test_keyframe_edits_retrack_only_their_neighbouring_segments(tmp_path, clip)
         video = upload(client, data).json()
         vid = video["id"]
         assert client.get(f"/api/videos/{vid}/workflow").status_code == 404
+        assert client.get(f"/api/videos/{vid}/segments").json()["workflow"] is False
         wf = client.put(f"/api/videos/{vid}/workflow", json={"tracker": "csrt"})
         assert wf.status_code == 200 and wf.json()["revision"] == 0
+        assert client.get(f"/api/videos/{vid}/segments").json()["workflow"] is True
         r = client.post(f"/api/videos/{vid}/keyframes", json={"frame": 0, "box": _gt(gt, 0)})
         assert r.status_code == 201, r.text
         assert r.json()["revision"] == 1
