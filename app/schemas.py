@@ -203,6 +203,11 @@ class RunOut(BaseModel):
             out.end_frame = r.start_frame - r.frames_total  # one before the last frame
         return out
 
+    @property
+    def final_frame(self) -> int:
+        """The last frame the run covers when complete (below ``start_frame`` backward)."""
+        return self.end_frame + 1 if self.direction == "backward" else self.end_frame - 1
+
 
 class BoxesOut(BaseModel):
     run_id: str

@@ -142,14 +142,17 @@ def find_failures(
     threshold: float,
     groundtruth: np.ndarray | None = None,
     criteria: FailureCriteria = FailureCriteria(),
+    start_frame: int | None = None,
 ) -> list[Failure]:
     """The frames worth a look, in frame order: final confidence below the threshold,
     re-detection ran, the box jumped from the previous traced frame, or (with ground truth)
     IoU fell below ``iou_floor`` where the previous frame was at or above it. A trace
-    without a single finite confidence is a tracker that has none (CSRT and the other
-    peers): confidence is no reason there, or every frame would be listed."""
+    whose tracked frames (all but ``start_frame``, the given box, where a peer's trace says
+    1.0; a backward pass starts on its last frame) have no finite confidence is a tracker
+    that has none (CSRT and the other peers): confidence is no reason there, or every frame
+    would be listed."""
     thr = criteria.threshold if criteria.threshold is not None else threshold
-    scored = any(math.isfinite(ft.confidence) for ft in frames.values())
+    scored = any(math.isfinite(ft.confidence) for i, ft in frames.items() if i != start_frame)
     out: list[Failure] = []
     prev_box: XYWH | None = None
     prev_iou: float | None = None

@@ -24,7 +24,7 @@ from typing import Any
 import numpy as np
 import viser
 
-from app.db import ACTIVE, RunRecord, VideoRecord
+from app.db import ACTIVE, RunOptions, RunRecord, VideoRecord
 from app.debugger import control
 from app.debugger.geometry import XYWH, FrameGeometry
 from app.debugger.host import Host
@@ -41,11 +41,20 @@ from app.debugger.render import WHITE, render, update_curve
 from app.debugger.review_panel import ReviewPanel
 from app.debugger.scene import FrameScene
 from app.errors import ApiError
+from app.schemas import RunOut
 from tracker_core.models import RANDOM_WEIGHTS
 
 log = logging.getLogger(__name__)
 
 MAX_FAILURE_BUTTONS = 40
+
+
+def _run_label(run: RunRecord, options: RunOptions | None) -> str:
+    """A run in the dropdown: id, tracker (MT/ST mode for TIMR), status, its frames in the
+    order it tracked them (a backward pass runs down: "23-1")."""
+    out = RunOut.from_record(run, options)
+    tracker = run.mode if out.tracker.startswith("timr") else out.tracker
+    return f"{run.id[:8]} · {tracker} · {run.status} · {run.start_frame}-{out.final_frame}"
 
 
 class Session:
@@ -73,7 +82,7 @@ class Session:
         self._run_labels: dict[str, str] = {}
         self._runs_seen: tuple[tuple[str, str, int], ...] = ()
         self._failure_buttons: list[Any] = []
-        self._failure_labels: tuple[str, ...] | None = ()
+        self._failure_labels: tuple[str, ...] | None = None  # None: no trace shown
         self._ticks = 0
         self.player = Player(self.lock, self._advance, host.stopping)
         self.scene = FrameScene(client, self.lock)
@@ -242,10 +251,7 @@ class Session:
         if seen == self._runs_seen and select is None and not select_newest:
             return
         self._runs_seen = seen
-        labels = {
-            f"{r.id[:8]} · {r.mode} · {r.status} · {r.start_frame}-{r.end_frame - 1}": r.id
-            for r in runs
-        }
+        labels = {_run_label(r, self.services.store.get_run_options(r.id)): r.id for r in runs}
         self._run_labels = labels
         current = select or (runs[0].id if select_newest and runs else None)
         if current is None and self.run is not None and self.run.id in labels.values():
@@ -330,7 +336,13 @@ class Session:
         if self.trace is None:
             self.failures = []
         else:
-            self.failures = find_failures(self.trace.frames, self.trace.threshold, self.groundtruth)
+            header = self.trace.header
+            self.failures = find_failures(
+                self.trace.frames,
+                self.trace.threshold,
+                self.groundtruth,
+                start_frame=None if header is None else header.start_frame,
+            )
         self._update_failures()
         update_curve(self)
 

@@ -383,8 +383,8 @@ function renderRuns() {
       progressCell(r),
       el("td", {}, r.fps ? r.fps.toFixed(2) : "–"),
       el("td", { title: changed ? `parameters: ${changed}` : "" },
-        `${r.mode} / ${r.seed}${changed ? " *" : ""}`),
-      el("td", {}, `${r.start_frame}–${r.end_frame - 1}`),
+        `${r.tracker === "csrt" ? "csrt" : r.mode} / ${r.seed}${changed ? " *" : ""}`),
+      el("td", {}, `${r.start_frame}–${r.direction === "backward" ? r.end_frame + 1 : r.end_frame - 1}`),
       downloads,
       actions,
     );

@@ -171,6 +171,10 @@ def test_debugger_review_folder_jumps_and_accepts(tmp_path, browser):
             time.sleep(0.05)
         ARTIFACTS.mkdir(parents=True, exist_ok=True)
         page.screenshot(path=str(ARTIFACTS / "annotation_review_debugger.png"))
+        # CSRT has no confidence: its frames are not all "low confidence (q=nan)" failures
+        assert session.trace is not None and len(session.trace.frames) > 1
+        assert not [f for f in session.failures if "low confidence" in f.reasons]
+        assert page.get_by_text("low confidence").count() == 0
         page.get_by_role("button", name="Accept this frame").click(timeout=120_000)
         _wait_keyframe(client.get, vid, top["frame"])
         # "Box size" sets the workflow's size; a change by another client shows up in it

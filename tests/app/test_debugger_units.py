@@ -12,6 +12,7 @@ from types import SimpleNamespace
 import numpy as np
 import pytest
 
+from app.db import RunOptions, RunRecord
 from app.debugger.geometry import (
     FrameGeometry,
     clip_planes,
@@ -29,6 +30,7 @@ from app.debugger.model import (
     probability_html,
 )
 from app.debugger.render import MAX_CANDIDATES_DRAWN, SCORE_BINS, _draw_candidates, frame_text
+from app.debugger.session import _run_label
 from app.settings import Settings, default_viser_port
 from tests.app.helpers import free_port, running_app
 from tracker_core.trace import (
@@ -227,6 +229,12 @@ def test_a_tracker_without_confidence_lists_no_low_confidence():
     unscored = {i: dataclasses.replace(f, confidence=math.nan) for i, f in frames.items()}
     by_frame = {f.frame: f.reasons for f in find_failures(unscored, 0.5)}
     assert by_frame == {6: ("re-detection",), 9: ("box jump",)}
+    # the app's peer traces give their start frame (the given box) a confidence of 1.0; a
+    # backward pass starts on its last frame
+    last = max(unscored)
+    unscored[last] = dataclasses.replace(unscored[last], confidence=1.0)
+    listed = {f.frame: f.reasons for f in find_failures(unscored, 0.5, start_frame=last)}
+    assert listed == by_frame
     one = {**frames, 2: dataclasses.replace(frames[2], confidence=math.nan)}
     assert {f.frame: f.reasons for f in find_failures(one, 0.5)}[2] == ("low confidence",)
 
@@ -400,3 +408,15 @@ def test_frame_text_names_a_rejected_box():
     text = frame_text(s, ft, None, None, None, (50.0, 2.0, 3.5, 4.0))  # type: ignore[arg-type]
     assert "rejected box (red) 50.0, 2.0, 3.5, 4.0" in text
     assert "rejected box" in frame_text(s, None, None, None, None, (1.0, 2.0, 3.0, 4.0))  # type: ignore[arg-type]
+
+
+def test_the_run_dropdown_names_the_tracker_and_a_backward_pass_runs_down():
+    run = RunRecord(
+        "ae66971ca1c77bbc", "v", "done", "mt", 0, "default", 23, (1.0, 2.0, 3.0, 4.0),
+        23, 23, 1, 27.0, None, None, (), 0.0, None, None,
+    )  # fmt: skip
+    assert _run_label(run, None) == "ae66971c · mt · done · 23-45"
+    backward = RunOptions(run.id, "csrt", "backward")
+    assert _run_label(run, backward) == "ae66971c · csrt · done · 23-1"
+    st = dataclasses.replace(run, mode="st", start_frame=0)
+    assert _run_label(st, RunOptions(run.id, "timr-st", "forward")) == "ae66971c · st · done · 0-22"
