@@ -240,7 +240,7 @@ CREATE INDEX IF NOT EXISTS segments_by_video ON annotation_segments (video_id, s
 Tracker = Literal["timr-mt", "timr-st", "csrt"]
 MergeRule = Literal["crossfade", "switch", "nearest", "confidence", "forward"]
 #: where a tracked segment's box sizes come from (app.annotation.merge.keyframe_sizes)
-BoxSize = Literal["track", "keyframes", "auto"]
+BoxSize = Literal["track", "keyframes"]
 Direction = Literal["forward", "backward"]
 XYWH = tuple[float, float, float, float]
 #: How many of the video's other user keyframes a TIMR run learns from when it starts (the
@@ -296,7 +296,7 @@ class WorkflowRecord:
     fallback: bool = FALLBACK  # untrusted stretches interpolated (app.annotation.merge)
     # (name, value): TrackerParams overrides its TIMR passes track with, as RunOptions.params
     params: tuple[tuple[str, ParamValue], ...] = ()
-    size: BoxSize = "track"  # tracked segments' box sizes: the passes', the keyframes' or auto
+    size: BoxSize = "track"  # tracked segments' box sizes: the passes' or the keyframes'
 
 
 @dataclass(frozen=True, slots=True)

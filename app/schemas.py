@@ -317,10 +317,9 @@ class WorkflowIn(_Strict):
     )
     size: BoxSize | None = Field(
         None,
-        description="tracked segments' box sizes: 'track' (the passes', the default), "
+        description="tracked segments' box sizes: 'track' (the passes', the default) or "
         "'keyframes' (each box keeps its centre and takes the keyframes' width and height, "
-        "linear between a segment's two: a fixed-size annotation convention) or 'auto' (the "
-        "keyframes' while two or more keyframes all have one size, else the passes')",
+        "linear between a segment's two: a fixed-size annotation convention)",
     )
 
 

@@ -40,8 +40,7 @@ results named ``WORKFLOW+kfN``; without it the server's default); ``--fallback o
 the interpolation of a segment's untrusted stretches (``app.annotation.merge``; results
 named ``WORKFLOW+fb1`` / ``+fb0``; without it the server's default); ``--size keyframes``
 the segment workflows' box sizes from the keyframes (``app.annotation.merge.keyframe_sizes``;
-``--size auto``: theirs while they are all of one size, ``merge.one_size``; results named
-``WORKFLOW+size=S``); ``--set KEY=VALUE``
+results named ``WORKFLOW+size=keyframes``); ``--set KEY=VALUE``
 (repeatable) a TrackerParams field for the TIMR runs of the server it starts (results
 named ``WORKFLOW+KEY=VALUE``).
 
@@ -73,7 +72,7 @@ import zipfile
 from collections.abc import Iterator, Mapping
 from contextlib import contextmanager, suppress
 from pathlib import Path
-from typing import Any, get_args
+from typing import Any
 
 import httpx
 import numpy as np
@@ -82,7 +81,6 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 from app.annotation.merge import iou  # noqa: E402
-from app.db import BoxSize  # noqa: E402
 from bench._server import Server  # noqa: E402
 from tests.clips import FAST_PARAMS  # noqa: E402
 from tracker_core.datasets import ImageFolderFrames, Sequence, find_sequences  # noqa: E402
@@ -567,7 +565,7 @@ def annotate(
     """One simulated annotation of ``seq``; the numbers of it. ``learn_keyframes``: how many
     other keyframes a TIMR run learns from (None: the server's default); ``fallback``: the
     workflow's interpolation of untrusted stretches on or off (None: the server's default);
-    ``size``: the workflow's box sizes, "track", "keyframes" or "auto" (None: the default);
+    ``size``: the workflow's box sizes, "track" or "keyframes" (None: the default);
     ``dump``: write the states and traces there (the ``segments`` and ``csrt`` loops; see
     :class:`Dump`)."""
     learn = {} if learn_keyframes is None else {"learn_keyframes": learn_keyframes}
@@ -819,11 +817,10 @@ def main(argv: list[str] | None = None) -> int:
     )
     p.add_argument(
         "--size",
-        choices=get_args(BoxSize),
+        choices=("track", "keyframes"),
         default=None,
-        help="the segment workflows' box sizes: the passes' (default), the keyframes' "
-        "(app.annotation.merge.keyframe_sizes) or auto (merge.one_size); the results are then "
-        "named WORKFLOW+size=S",
+        help="the segment workflows' box sizes: the passes' (default) or the keyframes' "
+        "(app.annotation.merge.keyframe_sizes); the results are then named WORKFLOW+size=S",
     )
     p.add_argument(
         "--set",

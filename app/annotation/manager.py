@@ -48,7 +48,6 @@ from app.annotation.merge import (
     interpolate,
     keyframe_sizes,
     merge_passes,
-    one_size,
 )
 from app.annotation.review import ReviewItem, review_list
 from app.annotation.state import AnnotationManager  # noqa: F401  (re-exported)
@@ -473,15 +472,12 @@ class MergedTrack:
 def merged(services: Services, video: VideoRecord) -> MergedTrack:
     """The workflow's merged track: keyframes, then each segment's merge or interpolation
     (and, with the workflow's ``fallback``, its untrusted stretches interpolated; with its
-    ``size`` "keyframes", the keyframes' box sizes; "auto": theirs when they are all of one
-    size, see :func:`app.annotation.merge.one_size`)."""
+    ``size`` "keyframes", the keyframes' box sizes)."""
     keys = {k.frame: k for k in services.store.list_annotations(video.id)}
     wf = services.store.get_workflow(video.id)
     rule: MergeRule = "crossfade" if wf is None else wf.merge
     fallback = wf is not None and wf.fallback
-    keyframe_size = wf is not None and (
-        wf.size == "keyframes" or (wf.size == "auto" and one_size(k.box for k in keys.values()))
-    )
+    keyframe_size = wf is not None and wf.size == "keyframes"
     threshold = _threshold(services)
     boxes: dict[int, MergedBox] = {}
     runs: dict[int, str] = {}

@@ -79,7 +79,7 @@ Couple, Bird1). It is for the annotator who puts keyframes on both sides of an o
 from __future__ import annotations
 
 import math
-from collections.abc import Iterable, Mapping, Sequence
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from typing import Literal
 
@@ -169,15 +169,6 @@ def keyframe_sizes(
         cx, cy = x + bw / 2.0, y + bh / 2.0
         out[f] = MergedBox((cx - w / 2.0, cy - h / 2.0, float(w), float(h)), m.source)
     return out
-
-
-def one_size(boxes: Iterable[XYWH], tolerance: float = 0.5) -> bool:
-    """Two or more ``boxes`` and all of one width and height (within ``tolerance`` px): the
-    keyframes of a fixed-size annotation (``size: "auto"`` then takes their size)."""
-    sizes = [(b[2], b[3]) for b in boxes]
-    return len(sizes) >= 2 and all(
-        abs(w - sizes[0][0]) <= tolerance and abs(h - sizes[0][1]) <= tolerance for w, h in sizes
-    )
 
 
 def doubtful(p: PassBox, threshold: float) -> bool:

@@ -155,10 +155,9 @@ def build_panel(gui: viser.GuiApi, backend_url: str) -> Panel:
             "Box size",
             BOX_SIZES,
             initial_value="track",
-            hint="the merged track's box sizes: 'track' (the passes'), 'keyframes' (each "
+            hint="the merged track's box sizes: 'track' (the passes') or 'keyframes' (each "
             "box keeps its centre and takes the keyframes' width and height, linear between "
-            "a segment's two) or 'auto' (the keyframes' while two or more keyframes all have "
-            "one size); nothing is re-tracked",
+            "a segment's two); nothing is re-tracked",
         )
         w["review_folder"] = gui.add_folder("Frames to check", expand_by_default=True)
     return Panel(**w)

@@ -30,14 +30,12 @@ function reviewSection() {
         el("input", { type: "text", id: "wf-params", size: "30", placeholder: "e.g. lost_follow=0.3" })),
       el("label", {
         title: "tracked: each box as the tracker sized it; keyframes: each box keeps the tracked "
-          + "centre and takes the keyframes' size (a fixed-size annotation convention); auto: "
-          + "the keyframes' while two or more keyframes all have one size, else tracked. "
+          + "centre and takes the keyframes' size (a fixed-size annotation convention). "
           + "Changes the merged track at once.",
       }, "box size ",
         el("select", { id: "wf-size", onchange: changeSize },
           el("option", { value: "track" }, "tracked"),
-          el("option", { value: "keyframes" }, "keyframes'"),
-          el("option", { value: "auto" }, "auto"))),
+          el("option", { value: "keyframes" }, "keyframes'"))),
       el("button", { type: "button", id: "add-keyframe", onclick: addKeyframe },
         "Keyframe here (re-track segments)"),
       el("button", { type: "button", id: "delete-keyframe", onclick: deleteKeyframe },
@@ -88,8 +86,7 @@ async function changeSize() {
   try {
     const size = $("wf-size").value;
     review.workflow = await api("PUT", `/api/videos/${state.video.id}/workflow`, { size });
-    const said = { track: "tracked", keyframes: "the keyframes'", auto: "auto (the keyframes' if all one size)" };
-    say("review-status", `box sizes: ${said[size]}`);
+    say("review-status", `box sizes: ${size === "track" ? "tracked" : "the keyframes'"}`);
     await refreshReview(true);
   } catch (err) {
     say("review-status", err.message, true);

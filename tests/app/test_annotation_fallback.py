@@ -115,8 +115,7 @@ def test_an_old_database_keeps_its_workflows_and_gains_the_new_columns(tmp_path,
 def test_sizes_from_the_keyframes_keep_the_centres(tmp_path, clip):
     """``PUT .../workflow {"size": "keyframes"}``: every tracked frame keeps its centre and
     takes the keyframes' size (linear between two, the nearest one's in the head and the
-    tail), the sources stay; "track" gives the passes' boxes back; "auto" is "track" while
-    the keyframes differ in size and "keyframes" once they are all of one size."""
+    tail), the sources stay; "track" gives the passes' boxes back."""
     data, gt = clip
     a, b = 2, 8
     box_a, box_b = [float(v) for v in gt[a]], [float(v) for v in gt[b]]
@@ -150,14 +149,3 @@ def test_sizes_from_the_keyframes_keep_the_centres(tmp_path, clip):
         client.put(f"/api/videos/{vid}/workflow", json={"size": "track"})
         assert _track(client, vid) == tracked
         assert client.put(f"/api/videos/{vid}/workflow", json={"size": "x"}).status_code == 422
-        assert client.put(f"/api/videos/{vid}/workflow", json={"size": "auto"}).status_code == 200
-        assert _track(client, vid) == tracked  # two sizes: the passes'
-        box_b[2:] = box_a[2:]  # b re-drawn at a's size: one size, so the keyframes'
-        client.post(f"/api/videos/{vid}/keyframes", json={"frame": b, "box": box_b})
-        wait_idle(client, vid)
-        auto = _track(client, vid)
-        assert all(np.allclose(e["box"][2:], box_a[2:], atol=1e-3) for e in auto.values())
-        client.put(f"/api/videos/{vid}/workflow", json={"size": "keyframes"})
-        assert _track(client, vid) == auto
-        client.put(f"/api/videos/{vid}/workflow", json={"size": "track"})
-        assert _track(client, vid) != auto  # the passes' own sizes

@@ -18,7 +18,6 @@ from app.annotation.merge import (
     iou,
     keyframe_sizes,
     merge_passes,
-    one_size,
 )
 from app.annotation.review import frame_scores, pass_signals, review_list, signal_score
 from app.db import AnnotationRecord
@@ -57,14 +56,6 @@ def test_keyframe_sizes_keep_the_centres_and_take_the_keyframes_size():
     head = keyframe_sizes(-1, None, 14, (9.0, 9.0, 50.0, 20.0), boxes)
     assert head[13].box == (-23.0, -8.0, 50.0, 20.0)
     assert keyframe_sizes(-1, None, 99, None, boxes) == boxes
-
-
-def test_one_size_needs_two_boxes_of_one_width_and_height():
-    assert one_size([(0, 0, 31, 37), (50, 9, 31.4, 36.6), (7, 7, 31, 37)])
-    assert not one_size([(0, 0, 31, 37), (0, 0, 31, 38)])  # 1 px taller
-    assert not one_size([(0, 0, 31, 37)])  # one keyframe tells no convention
-    assert not one_size([])
-    assert not one_size([(0, 0, 31, 37), (0, 0, 37, 31)])
 
 
 def test_iou():
