@@ -72,7 +72,7 @@ import zipfile
 from collections.abc import Iterator, Mapping
 from contextlib import contextmanager, suppress
 from pathlib import Path
-from typing import Any
+from typing import Any, get_args
 
 import httpx
 import numpy as np
@@ -81,6 +81,7 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 from app.annotation.merge import iou  # noqa: E402
+from app.db import BoxSize  # noqa: E402
 from bench._server import Server  # noqa: E402
 from tests.clips import FAST_PARAMS  # noqa: E402
 from tracker_core.datasets import ImageFolderFrames, Sequence, find_sequences  # noqa: E402
@@ -817,7 +818,7 @@ def main(argv: list[str] | None = None) -> int:
     )
     p.add_argument(
         "--size",
-        choices=("track", "keyframes"),
+        choices=get_args(BoxSize),
         default=None,
         help="the segment workflows' box sizes: the passes' (default) or the keyframes' "
         "(app.annotation.merge.keyframe_sizes); the results are then named WORKFLOW+size=S",

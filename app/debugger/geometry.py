@@ -15,6 +15,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from app.annotation.merge import iou
+
 XYWH = tuple[float, float, float, float]
 
 #: Overlays float this far (scene units = pixels) in front of the image.
@@ -109,16 +111,11 @@ def cxcywh_to_xywh_array(boxes: np.ndarray) -> np.ndarray:
 
 
 def iou_xywh(a: XYWH | np.ndarray, b: XYWH | np.ndarray) -> float:
-    """Intersection over union of two ``x, y, w, h`` boxes (0 when either is empty/NaN)."""
-    ax, ay, aw, ah = (float(v) for v in a)
-    bx, by, bw, bh = (float(v) for v in b)
-    if not all(math.isfinite(v) for v in (ax, ay, aw, ah, bx, by, bw, bh)):
+    """Intersection over union of two ``x, y, w, h`` boxes (0 when either is empty/NaN):
+    :func:`app.annotation.merge.iou` with a guard for the NaN boxes a trace may hold."""
+    if not all(math.isfinite(float(v)) for v in (*a, *b)):
         return 0.0
-    iw = max(0.0, min(ax + aw, bx + bw) - max(ax, bx))
-    ih = max(0.0, min(ay + ah, by + bh) - max(ay, by))
-    inter = iw * ih
-    union = aw * ah + bw * bh - inter
-    return inter / union if union > 0 else 0.0
+    return iou(a, b)
 
 
 def score_colors(scores: np.ndarray) -> np.ndarray:
